@@ -1,0 +1,3 @@
+from mmds.cli import main
+
+main()
