@@ -346,7 +346,7 @@ class DMCMultiModalEnv(gym.Env):
                 )
             if "depth" in mods:
                 obs[stream_key("depth", cam.name)] = cond.depth.apply(
-                    frame.depth, self._sensor_rng, far=self.renderer.near_far[1]
+                    frame.depth, self._sensor_rng, max_range=self.depth_max
                 )
             if "segmentation" in mods:
                 obs[stream_key("segmentation", cam.name)] = frame.segmentation

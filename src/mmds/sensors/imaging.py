@@ -60,7 +60,8 @@ class RGBSensor:
 class DepthSensor:
     """Depth camera: axial noise with std ``noise_coeff * z**2`` metres (structured-light model).
 
-    Pixels at the far clipping plane (sky, no surface) carry no measurement and stay as rendered.
+    Only depths inside the working range ``max_range`` get noise; farther pixels (horizon, sky)
+    stay as rendered, since writers and encoders clip them to the task's ``depth_max`` anyway.
     """
 
     noise_coeff: float = 0.0  # 1/m
@@ -69,12 +70,12 @@ class DepthSensor:
     def is_identity(self) -> bool:
         return self.noise_coeff == 0
 
-    def apply(self, depth: np.ndarray, rng: np.random.Generator, far: float = np.inf) -> np.ndarray:
+    def apply(self, depth: np.ndarray, rng: np.random.Generator, max_range: float = np.inf) -> np.ndarray:
         """Metric depth (H, W) float32 -> noisy metric depth (H, W) float32, never negative."""
         if self.is_identity:
             return depth
         noise = self.noise_coeff * depth**2 * rng.standard_normal(depth.shape, dtype=np.float32)
-        noisy = np.where(depth < 0.999 * far, depth + noise, depth)
+        noisy = np.where(depth < max_range, depth + noise, depth)
         return np.maximum(noisy, 0.0).astype(np.float32)
 
     def to_dict(self) -> dict:

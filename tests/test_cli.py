@@ -1,0 +1,72 @@
+"""The command line: version, help, the demo's outputs, and one-line errors with nothing left on disk."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mmds
+
+
+def mmds_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "mmds", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_version_and_help():
+    r = mmds_cli("--version")
+    assert r.returncode == 0 and r.stdout.strip() == f"mmds {mmds.__version__}"
+    r = mmds_cli("--help")
+    assert r.returncode == 0 and "demo" in r.stdout and "envs" in r.stdout
+    r = mmds_cli("envs")
+    assert r.returncode == 0 and "dmc:cheetah-run" in r.stdout and "midnight" in r.stdout
+
+
+def test_demo_records_every_stream(tmp_path):
+    out = tmp_path / "demo"
+    r = mmds_cli("demo", "--out", str(out), "--episodes", "2", "--max-steps", "6", "--size", "48",
+                 "--cameras", "fixed,lookatcart")
+    assert r.returncode == 0, r.stderr
+    assert f"dataset:       {out}" in r.stdout and "contact sheet:" in r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 2 and summary["frames"] == 12
+    run = json.loads((out / "run.json").read_text())
+    assert run["versions"]["mujoco"] == "4.0.1" and run["command"][1:3] == ["demo", "--out"]
+    assert run["config"]["seed"] == 0 and run["spec"]["condition"]["name"] == "normal"
+    assert (out / "contact_sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    ep = np.load(out / "episodes" / "episode_000001.npz")
+    assert ep["images.lookatcart"].shape == (6, 48, 48, 3) and ep["images.fixed_depth"].dtype == np.float32
+    assert ep["events.fixed"].shape == (6, 5, 48, 48) and ep["action"].shape == (6, 1)
+    raw, idx = ep["events_raw.fixed"], ep["events_raw.fixed.frame_index"]
+    assert len(raw) == len(idx) > 0 and idx.max() <= 5
+    np.testing.assert_allclose(ep["events.fixed"].sum(axis=(1, 2, 3)), np.bincount(idx, weights=raw["p"], minlength=6),
+                               atol=1e-3)
+    assert not list(out.rglob("*.partial"))
+    # idempotent: running again replaces the earlier demo
+    assert mmds_cli("demo", "--out", str(out), "--episodes", "1", "--max-steps", "3", "--size", "32").returncode == 0
+    assert json.loads((out / "summary.json").read_text())["frames"] == 3
+    assert not (out / "episodes" / "episode_000001.npz").exists()
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--env", "dmc:cartpole-swimup"], "error: unknown task 'dmc:cartpole-swimup'"),
+    (["--cameras", "top"], "error: unknown camera 'top'"),
+    (["--modalities", "rgb,lidar"], "error: unknown modality 'lidar'"),
+    (["--size", "0"], "error: image size must be a positive integer"),
+    (["--episodes", "0"], "error: --episodes and --max-steps must be at least 1"),
+])
+def test_demo_bad_options_are_one_line_and_write_nothing(tmp_path, args, message):
+    out = tmp_path / "demo"
+    r = mmds_cli("demo", "--out", str(out), *args)
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith(message) and len(r.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_demo_refuses_a_foreign_non_empty_folder(tmp_path):
+    (tmp_path / "precious.txt").write_text("keep me")
+    r = mmds_cli("demo", "--out", str(tmp_path), "--max-steps", "2")
+    assert r.returncode == 2 and "is not an mmds demo" in r.stderr
+    assert (tmp_path / "precious.txt").read_text() == "keep me"
