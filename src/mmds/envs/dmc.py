@@ -337,13 +337,10 @@ class DMCMultiModalEnv(gym.Env):
             frame = self.renderer.render(
                 cam.id, rgb=want_rgb, depth="depth" in mods, segmentation="segmentation" in mods
             )
-            radiance = None
-            if want_rgb and not (cond.rgb.is_identity and cond.lighting.illuminance == 1.0 and "events" not in mods):
-                radiance = self._radiance(frame.rgb)
+            plain = cond.rgb.is_identity and cond.lighting.illuminance == 1.0  # RGB is the render itself
+            radiance = self._radiance(frame.rgb) if want_rgb and ("events" in mods or not plain) else None
             if "rgb" in mods:
-                obs[stream_key("rgb", cam.name)] = (
-                    frame.rgb if radiance is None else cond.rgb.apply(radiance, self._sensor_rng)
-                )
+                obs[stream_key("rgb", cam.name)] = frame.rgb if plain else cond.rgb.apply(radiance, self._sensor_rng)
             if "depth" in mods:
                 obs[stream_key("depth", cam.name)] = cond.depth.apply(
                     frame.depth, self._sensor_rng, max_range=self.depth_max

@@ -156,44 +156,48 @@ class EventSimulator:
             raise ValueError(f"event samples must move forward in time ({self._t_prev} -> {t_new} ns)")
         c = self.config
         new = self.log_intensity(intensity)
-        prev, ref = self._prev, self._ref
         if c.leak_rate_hz > 0:
-            ref -= self.pos_thr * (c.leak_rate_hz * dt * 1e-9)
-        parts = [self._crossings(new, prev, ref, +1, dt), self._crossings(new, prev, ref, -1, dt)]
-        parts += self._noise(dt)
+            self._ref -= self.pos_thr * (c.leak_rate_hz * dt * 1e-9)
+        parts = [self._crossings(new, dt)] + self._noise(dt)
         self._prev = new
         self._t_prev = t_new
-        events = np.concatenate(parts)
+        events = np.concatenate(parts) if len(parts) > 1 else parts[0]
         return events[np.argsort(events["t_ns"], kind="stable")]
 
-    def _crossings(self, new, prev, ref, sign: int, dt: int) -> np.ndarray:
-        """Threshold crossings of one polarity; moves ``ref`` in place."""
-        thr = self.pos_thr if sign > 0 else self.neg_thr
-        n = np.floor(sign * (new - ref) / thr).astype(np.int64)
-        n[n < 0] = 0
-        ys, xs = np.nonzero(n)
-        if ys.size == 0:
+    def _crossings(self, new: np.ndarray, dt: int) -> np.ndarray:
+        """Threshold crossings of both polarities since the previous sample; moves the reference."""
+        ref = self._ref
+        diff = new - ref
+        idx = np.flatnonzero((diff >= self.pos_thr) | (diff <= -self.neg_thr))
+        if idx.size == 0:
             return empty_events()
-        counts = n[ys, xs]
-        p_prev, p_new, p_ref, p_thr = prev[ys, xs], new[ys, xs], ref[ys, xs], thr[ys, xs]
-        slope = p_new - p_prev
-        out = []
-        last_t = self._last_t[ys, xs]
+        d = diff.ravel()[idx]
+        sign = np.where(d > 0, 1, -1).astype(np.int8)
+        thr = np.where(d > 0, self.pos_thr.ravel()[idx], self.neg_thr.ravel()[idx])
+        counts = np.floor(np.abs(d) / thr).astype(np.int64)
+        p_prev, p_ref = self._prev.ravel()[idx], ref.ravel()[idx]
+        slope = new.ravel()[idx] - p_prev
+        step = sign * thr  # signed level spacing
+        last_t = self._last_t.ravel()[idx]
+        refractory = self.config.refractory_ns
+        out_idx, out_t, out_p = [], [], []
         for k in range(1, int(counts.max()) + 1):
-            live = counts >= k
-            level = p_ref + sign * k * p_thr
+            level = p_ref + k * step
             with np.errstate(divide="ignore", invalid="ignore"):
                 frac = np.where(slope != 0, (level - p_prev) / slope, 1.0)
             t = self._t_prev + np.rint(np.clip(frac, 0.0, 1.0) * dt).astype(np.int64)
-            ok = live & (t - last_t >= self.config.refractory_ns)
+            ok = (counts >= k) & (t - last_t >= refractory)
             last_t = np.where(ok, t, last_t)
-            if ok.any():
-                e = np.empty(int(ok.sum()), dtype=EVENT_DTYPE)
-                e["x"], e["y"], e["t_ns"], e["p"] = xs[ok], ys[ok], t[ok], sign
-                out.append(e)
-        self._last_t[ys, xs] = last_t
-        ref[ys, xs] = p_ref + sign * counts * p_thr
-        return np.concatenate(out) if out else empty_events()
+            out_idx.append(idx[ok])
+            out_t.append(t[ok])
+            out_p.append(sign[ok])
+        self._last_t.ravel()[idx] = last_t
+        ref.ravel()[idx] = p_ref + counts * step
+        flat = np.concatenate(out_idx)
+        e = np.empty(flat.size, dtype=EVENT_DTYPE)
+        e["y"], e["x"] = np.divmod(flat, self.width)
+        e["t_ns"], e["p"] = np.concatenate(out_t), np.concatenate(out_p)
+        return e
 
     def _noise(self, dt: int) -> list[np.ndarray]:
         c, rng, npx = self.config, self._rng, self.height * self.width
