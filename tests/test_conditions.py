@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import mmds
-from mmds.envs.conditions import get_condition
+from mmds.envs.conditions import Lighting, get_condition
 from mmds.errors import MmdsError
 from mmds_testutil import run_steps
 
@@ -111,3 +111,37 @@ def test_conditions_compose_and_bad_names_are_clear():
         get_condition("foggy")
     with pytest.raises(MmdsError, match=r"occlusion ratio must be in \[0, 1\)"):
         get_condition("occlusion", occlusion=1.5)
+
+
+def _render_with_lights_scaled(k: float):
+    from dm_control import suite
+
+    from mmds.envs.renderer import OnePassRenderer
+
+    env = suite.load("cartpole", "swingup", task_kwargs={"random": 0})
+    env.reset()
+    Lighting(ambient=k, diffuse=k, specular=k).apply_to_model(env.physics.model)
+    frame = OnePassRenderer(env.physics, [0], 84, 84, "fast").render(0, segmentation=True)
+    return frame.rgb.astype(float), frame.segmentation
+
+
+def test_shading_is_linear_in_light_intensity():
+    """Why illuminance is applied in float: halving every MuJoCo light halves lit radiance (to 1 DN).
+
+    Untextured geoms (cart, pole); textured ones (the floor) deviate by a few DN where OpenGL
+    clamps the summed lighting at 1 before multiplying by the texture.
+    """
+    full, seg = _render_with_lights_scaled(1.0)
+    half, _ = _render_with_lights_scaled(0.5)
+    lit = (seg > 0)[..., None] & (full < 250)
+    assert lit.sum() > 300
+    assert np.abs(half - 0.5 * full)[lit].max() <= 1.0
+
+
+def test_conditions_change_the_model_lights():
+    night = mmds.make_env("dmc:cartpole-swingup", modalities="rgb", condition="midnight")
+    m = night.physics.model
+    assert np.all(m.light_ambient == 0) and np.all(m.vis.headlight.ambient == 0)
+    assert np.allclose(m.light_diffuse, 0.7)  # diffuse untouched
+    dazz = mmds.make_env("dmc:cartpole-swingup", modalities="rgb", condition="dazzling")
+    assert np.allclose(dazz.physics.model.light_specular, 0.3 * 6.0)

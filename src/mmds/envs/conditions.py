@@ -5,9 +5,12 @@ A condition has three parts, each applied where it physically acts:
 * :class:`Lighting` changes the MuJoCo model's lights (ambient / diffuse / specular of every
   light and of the headlight) and sets the scene's overall light level ``illuminance``.
   MuJoCo's shading is linear in light intensity, so scaling every light by ``k`` scales the
-  rendered radiance by ``k``; mmds applies that factor in floating point after the render
-  instead of inside OpenGL, so that it is not clamped at 1 or quantised to 8 bits before the
-  sensors see it (a real scene has no such clamp either).
+  rendered radiance of lit surfaces by ``k`` (tested to 1 DN on untextured geoms; textured
+  ones deviate by a few DN where OpenGL clamps summed lighting at 1 before texturing). mmds
+  applies that factor in floating point after the render instead of inside OpenGL, so that it
+  is not clamped at 1 or quantised to 8 bits before the sensors see it (a real scene has no
+  such clamp either). The skybox, an unlit emitter in MuJoCo, is scaled by the same factor:
+  a night sky is dark too.
 * the RGB and depth sensor models of :mod:`mmds.sensors.imaging` (exposure clipping, noise,
   glare, 8-bit quantisation);
 * the event camera sees the radiance *before* the RGB sensor's clipping and quantisation,
