@@ -100,10 +100,11 @@ def test_intrinsics_project_geom_centre_onto_its_segmentation():
 
 def test_fast_profile_disables_multisampling_and_shadows():
     env = mmds.make_env("dmc:cartpole-swingup", modalities="rgb", size=84, profile="fast")
+    flags = env.renderer._scene.flags  # the renderer (and its GL context) is made on first use
     assert env.physics.model.vis.quality.offsamples == 0
-    flags = env.renderer._scene.flags
     assert not flags[mujoco.mjtRndFlag.mjRND_SHADOW] and not flags[mujoco.mjtRndFlag.mjRND_REFLECTION]
     std = mmds.make_env("dmc:cartpole-swingup", modalities="rgb", size=84, profile="standard")
+    assert std.renderer.profile == "standard"
     assert std.physics.model.vis.quality.offsamples == 4
     a, _ = env.reset(seed=0)
     b, _ = std.reset(seed=0)

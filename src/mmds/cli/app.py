@@ -91,6 +91,62 @@ def demo(
 
 
 @app.command()
+def collect(
+    ctx: typer.Context,
+    env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task> (see `mmds envs`).")] = "dmc:cartpole-swingup",
+    modalities: Annotated[str, typer.Option(help="Comma-separated: rgb,depth,segmentation,events,state.")]
+    = "rgb,depth,state",
+    cameras: Annotated[str, typer.Option(help="Comma-separated camera names or ids (default: the task's usual one).")]
+    = "",
+    size: Annotated[int, typer.Option(help="Image side in pixels.")] = 84,
+    episodes: Annotated[int, typer.Option(help="Episodes to record (the total, when resuming).")] = 10,
+    max_steps: Annotated[int, typer.Option("--max-steps", help="Recorded frames per episode.")] = 100,
+    policy: Annotated[str, typer.Option(help="random, ou (Ornstein-Uhlenbeck) or a policy checkpoint folder.")]
+    = "random",
+    noise: Annotated[float, typer.Option(help="Gaussian action noise, std as a fraction of the action half-range.")]
+    = 0.0,
+    condition: Annotated[str, typer.Option(help="normal, midnight, dazzling, noisy, occlusion (or a+b).")] = "normal",
+    seed: Annotated[int, typer.Option(help="Base seed: episode i uses seed + i.")] = 0,
+    format: Annotated[str, typer.Option("--format", help="lerobot, mcap or lerobot,mcap.")] = "lerobot",
+    workers: Annotated[int, typer.Option(help="Worker processes (one renderer each).")] = 1,
+    out_dir: Annotated[str, typer.Option("--out", help="Output dataset folder (new, or with --resume).")]
+    = "data/cartpole",
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted collection in --out.")] = False,
+    profile: Annotated[str, typer.Option(help="Visual profile: fast or standard.")] = "fast",
+    events: Annotated[str, typer.Option(help="Event-simulator preset (see `mmds envs`).")] = "carla-default",
+    event_tensor: Annotated[bool, typer.Option("--event-tensor", help="Also store the event voxel grids "
+                                               "(raw events always go to the sidecar).")] = False,
+    codec: Annotated[str, typer.Option(help="RGB video codec: libsvtav1, h264 or hevc.")] = "libsvtav1",
+    rgb_storage: Annotated[str, typer.Option("--rgb-storage", help="video, or image (lossless PNG).")] = "video",
+    config: Annotated[str, typer.Option("--config", help="YAML or TOML file with any of these options; "
+                                        "options given on the command line win.")] = "",
+) -> None:
+    """Record multi-modal episodes to a LeRobot v3 dataset and/or ROS 2 MCAP files (crash-safe, parallel)."""
+    from mmds.datasets.collect import CollectConfig, load_config_file
+    from mmds.datasets.collect import collect as run_collect
+
+    values = {"env": env, "modalities": _csv(modalities), "cameras": _csv(cameras) or None, "size": size,
+              "episodes": episodes, "max_steps": max_steps, "policy": policy, "noise": noise,
+              "condition": condition, "seed": seed, "format": _csv(format), "workers": workers, "out": out_dir,
+              "resume": resume, "profile": profile, "events": events, "event_tensor": event_tensor,
+              "codec": codec, "rgb_storage": rgb_storage}
+    if config:
+        param_of = {"out": "out_dir"}
+        for key, value in load_config_file(config).items():
+            source = ctx.get_parameter_source(param_of.get(key, key))
+            if source is None or source.name == "DEFAULT":
+                values[key] = tuple(_csv(value)) if key in ("modalities", "cameras", "format") and \
+                    isinstance(value, str) else (tuple(value) if isinstance(value, list) else value)
+    cfg = CollectConfig(**values)
+    with LazyBar(cfg.episodes * cfg.max_steps, "frames", "collecting", console, rate=True) as advance:
+        summary = run_collect(cfg, progress=advance)
+    out.print(f"[bold green]collected[/] {summary['new_episodes']} new episodes ({summary['episodes']} in all), "
+              f"{summary['frames']} frames, {summary['bytes'] / 2**20:.1f} MiB, {summary['seconds']:.1f} s "
+              f"-> {', '.join(summary['formats'])}")
+    out.print(f"dataset: {summary['out']}")
+
+
+@app.command()
 def envs() -> None:
     """List the tasks, conditions, event presets and visual profiles."""
     from mmds.envs import CONDITIONS, dmc_tasks

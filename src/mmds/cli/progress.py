@@ -3,14 +3,35 @@
 from __future__ import annotations
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.text import Text
+
+
+class _RateColumn(ProgressColumn):
+    """Items per second over the task so far."""
+
+    def __init__(self, unit: str):
+        super().__init__()
+        self.unit = unit
+
+    def render(self, task) -> Text:
+        speed = task.finished_speed or task.speed
+        return Text(f"{speed:6.1f} {self.unit}/s" if speed else f"   -- {self.unit}/s")
 
 
 class LazyBar:
     """``with LazyBar(total, "frames") as advance: work(progress=advance)``."""
 
-    def __init__(self, total: int, unit: str, label: str, console: Console):
-        self.total, self.unit, self.label, self.console = total, unit, label, console
+    def __init__(self, total: int, unit: str, label: str, console: Console, rate: bool = False):
+        self.total, self.unit, self.label, self.console, self.rate = total, unit, label, console, rate
         self._bar: Progress | None = None
         self._task = None
 

@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 from mmds.envs.cameras import CameraSpec, camera_extrinsics, camera_fovy, camera_name  # noqa: E402
 from mmds.envs.conditions import Condition, get_condition, occlusion_rect  # noqa: E402
 from mmds.envs.registry import DEFAULT_CAMERA, default_action_repeat, parse_env_id  # noqa: E402
-from mmds.envs.renderer import PROFILES, OnePassRenderer  # noqa: E402
+from mmds.envs.renderer import PROFILES, OnePassRenderer, clip_planes  # noqa: E402
 from mmds.errors import MmdsError, choose  # noqa: E402
 from mmds.sensors.events import EventConfig, EventSimulator, event_config, luminance  # noqa: E402
 from mmds.sensors.representations import REPRESENTATIONS, representation_shape, to_tensor  # noqa: E402
@@ -133,9 +133,7 @@ class DMCMultiModalEnv(gym.Env):
             for c in self.camera_ids
         ]
         self._needs_image = any(m in self.modalities for m in ("rgb", "depth", "segmentation", "events"))
-        self.renderer = (
-            OnePassRenderer(physics, self.camera_ids, self.height, self.width, profile) if self._needs_image else None
-        )
+        self._renderer: OnePassRenderer | None = None  # created on first render (no GL context before)
         self._state_spec = self._dmc.observation_spec()
         self.fps = 1.0 / (self._dmc.control_timestep() * self.action_repeat)
         self.spec_streams = self._build_streams()
@@ -145,6 +143,16 @@ class DMCMultiModalEnv(gym.Env):
             aspec.minimum.astype(np.float32), aspec.maximum.astype(np.float32), dtype=np.float32
         )
         self._seed_all(int(seed))
+
+    @property
+    def renderer(self) -> OnePassRenderer:
+        """The one-pass renderer, created on first use so that an environment that never renders
+        (an option check, a parent process about to fork workers) opens no OpenGL context."""
+        if self._renderer is None:
+            if not self._needs_image:
+                raise MmdsError("this environment has no image modality to render: add rgb, depth, ...")
+            self._renderer = OnePassRenderer(self._dmc.physics, self.camera_ids, self.height, self.width, self.profile)
+        return self._renderer
 
     # ---- set-up -------------------------------------------------------------------------
     def _seed_all(self, seed: int) -> None:
@@ -164,7 +172,7 @@ class DMCMultiModalEnv(gym.Env):
 
     def _build_streams(self) -> list[StreamSpec]:
         H, W = self.height, self.width
-        near, far = self.renderer.near_far if self.renderer else (0.0, 0.0)
+        near, far = clip_planes(self._dmc.physics.model)
         streams = []
         for cam in self.cameras:
             if "rgb" in self.modalities:
@@ -307,7 +315,7 @@ class DMCMultiModalEnv(gym.Env):
         return self.renderer.render(self.camera_ids[0], depth=False).rgb
 
     def close(self):
-        self.renderer = None
+        self._renderer = None
         self._dmc.close()
 
     # ---- observation ------------------------------------------------------------------

@@ -50,6 +50,12 @@ def apply_profile_to_model(physics, profile: str) -> None:
         physics.model.vis.quality.offsamples = 0
 
 
+def clip_planes(model) -> tuple[float, float]:
+    """Near and far clipping planes in metres (MuJoCo: ``znear`` / ``zfar`` times the model extent)."""
+    extent = model.stat.extent
+    return float(model.vis.map.znear * extent), float(model.vis.map.zfar * extent)
+
+
 @dataclass
 class Frame:
     """One rendered view: ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 metres,
@@ -88,9 +94,7 @@ class OnePassRenderer:
         self._rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
         self._depth = np.empty((self.height, self.width), dtype=np.float32)
         self._seg = np.empty((self.height, self.width, 3), dtype=np.uint8)
-        extent = model.stat.extent
-        self._near = float(model.vis.map.znear * extent)
-        self._far = float(model.vis.map.zfar * extent)
+        self._near, self._far = clip_planes(model)
         with physics.contexts.gl.make_current() as ctx:
             ctx.call(mujoco.mjr_setBuffer, mujoco.mjtFramebuffer.mjFB_OFFSCREEN, physics.contexts.mujoco.ptr)
 

@@ -1,0 +1,355 @@
+"""``mmds collect``: record episodes of a multi-modal task to LeRobot v3 and / or ROS 2 MCAP.
+
+Episode ``i`` always uses seed ``seed + i`` (task, sensors, events, policy), so any number of
+workers, and any resume, gives the same episodes. Each worker process owns one environment
+(one renderer) and writes finished episodes into staging; the parent merges them in index
+order (see :mod:`mmds.datasets.layout` for the crash-safe commit).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import json
+import multiprocessing as mp
+import os
+import queue
+import shutil
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmds.datasets import layout, lerobot_io
+from mmds.datasets.features import lerobot_features, to_frame
+from mmds.datasets.sidecar import write_events
+from mmds.errors import MmdsError
+from mmds.versions import versions
+
+FORMATS = ("lerobot", "mcap")
+#: Options that must match when resuming (the rest may change: episodes, workers, resume).
+_RESUME_FIXED = ("env", "modalities", "cameras", "size", "max_steps", "policy", "noise", "condition", "seed",
+                 "format", "profile", "events", "event_repr", "event_tensor", "codec", "rgb_storage",
+                 "action_repeat", "event_subframes", "occlusion")
+
+
+@dataclass
+class CollectConfig:
+    """Options of ``mmds collect`` (same names on the command line and in ``--config`` files)."""
+
+    env: str = "dmc:cartpole-swingup"
+    modalities: tuple[str, ...] = ("rgb", "depth", "state")
+    cameras: tuple[str, ...] | None = None
+    size: int = 84
+    episodes: int = 10
+    max_steps: int = 100
+    policy: str = "random"
+    noise: float = 0.0
+    condition: str = "normal"
+    seed: int = 0
+    format: tuple[str, ...] = ("lerobot",)
+    workers: int = 1
+    out: str = "data/cartpole"
+    resume: bool = False
+    profile: str = "fast"
+    events: str = "carla-default"
+    event_repr: str = "voxel"
+    event_tensor: bool = False
+    codec: str = "libsvtav1"
+    rgb_storage: str = "video"
+    action_repeat: int | None = None
+    event_subframes: bool = False
+    occlusion: float | None = None
+    extra: dict = field(default_factory=dict)
+
+    def validate(self) -> CollectConfig:
+        if self.episodes < 1 or self.max_steps < 1:
+            raise MmdsError("--episodes and --max-steps must be at least 1")
+        if self.workers < 1:
+            raise MmdsError(f"--workers must be at least 1, got {self.workers}")
+        bad = [f for f in self.format if f not in FORMATS]
+        if bad or not self.format:
+            raise MmdsError(f"unknown --format {bad[0] if bad else ''!r}: choose lerobot, mcap or lerobot,mcap")
+        return self
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("extra")
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def load_config_file(path: str | Path) -> dict:
+    """Options from a YAML or TOML file (keys as on the command line, ``-`` or ``_``)."""
+    p = Path(path)
+    if not p.is_file():
+        raise MmdsError(f"--config {p}: no such file")
+    text = p.read_text()
+    try:
+        if p.suffix == ".toml":
+            data = tomllib.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+    except Exception as exc:  # yaml / toml parse errors
+        raise MmdsError(f"--config {p}: cannot parse ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise MmdsError(f"--config {p}: expected a mapping of option names to values")
+    data = {k.replace("-", "_"): v for k, v in data.items()}
+    known = {f.name for f in dataclasses.fields(CollectConfig)} - {"extra"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise MmdsError(f"--config {p}: unknown option {unknown[0]!r}")
+    return data
+
+
+# ---- one episode ----------------------------------------------------------------------------
+def _make_env(cfg: CollectConfig):
+    from mmds.envs import make_env
+
+    return make_env(cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.size,
+                    condition=cfg.condition, seed=cfg.seed, action_repeat=cfg.action_repeat,
+                    profile=cfg.profile, events=cfg.events, event_repr=cfg.event_repr,
+                    event_subframes=cfg.event_subframes, occlusion=cfg.occlusion)
+
+
+def dataset_features(cfg: CollectConfig, env) -> dict:
+    feats = lerobot_features(env.spec_streams, env.action_space.shape[0], cfg.rgb_storage, cfg.event_tensor)
+    feats["t_ns"] = {"dtype": "int64", "shape": (1,), "names": None}
+    return feats
+
+
+class EpisodeRecorder:
+    """Runs and writes episodes for one worker (one environment, one renderer)."""
+
+    def __init__(self, cfg: CollectConfig, root: Path):
+        from mmds.datasets.mcap_writer import joint_layout
+        from mmds.policies import make_policy
+
+        self.cfg, self.root = cfg, Path(root)
+        self.env = _make_env(cfg)
+        self.policy = make_policy(cfg.policy, self.env.action_space, cfg.noise)
+        self.features = dataset_features(cfg, self.env)
+        self.task = self.env.env_id.split(":", 1)[1]
+        self.joints = joint_layout(self.env.physics)
+        self.event_cams = [c.name for c in self.env.cameras] if "events" in self.env.modalities else []
+
+    def record(self, index: int, progress=None) -> dict:
+        """Record episode ``index`` into staging; returns its episode record."""
+        from mmds.datasets.mcap_writer import EpisodeMcapWriter
+
+        cfg, env = self.cfg, self.env
+        name = layout.episode_name(index)
+        final = layout.staging_dir(self.root) / name
+        partial = final.with_name(name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        seed = cfg.seed + index
+        obs, info = env.reset(seed=seed)
+        self.policy.reset(seed)
+        lr = lerobot_io.EpisodeDataset(partial / "lerobot", env.fps, self.features, cfg.codec, env.depth_max,
+                                       cfg.max_steps) if "lerobot" in cfg.format else None
+        mc = EpisodeMcapWriter(partial / f"{name}.mcap", env.cameras, *self.joints,
+                               {"episode_index": index, "seed": seed, "env": cfg.env, "condition": cfg.condition,
+                                "fps": env.fps, "spec": env.describe()}) if "mcap" in cfg.format else None
+        raw = {c: [] for c in self.event_cams}
+        t_first, frames = info["t_ns"], 0
+        try:
+            for t in range(cfg.max_steps):
+                action = self.policy.act(obs)
+                ext = {c.name: env.camera_extrinsics(c.name) for c in env.cameras if c.id >= 0} if mc else {}
+                nobs, reward, terminated, truncated, ninfo = env.step(action)
+                done = terminated or truncated or t == cfg.max_steps - 1
+                if lr:
+                    frame = to_frame(obs, action, reward, done, self.features, self.task)
+                    frame["t_ns"] = np.array([info["t_ns"]], np.int64)
+                    lr.add(frame)
+                if mc:
+                    mc.write_frame(obs, info["events"], action, reward, info["t_ns"], ext)
+                for c in self.event_cams:
+                    raw[c].append(info["events"][c])
+                frames += 1
+                t_last = info["t_ns"]
+                obs, info = nobs, ninfo
+                if progress:
+                    progress(1)
+                if terminated or truncated:
+                    break
+            if lr:
+                lr.close()
+            if mc:
+                mc.close()
+            for c in self.event_cams:
+                write_events(partial / "events" / f"{c}.parquet", raw[c])
+            record = {"episode_index": index, "seed": seed, "frames": frames, "t_ns_first": t_first,
+                      "t_ns_last": t_last, "event_cameras": self.event_cams, "mcap": mc is not None,
+                      "events": {c: int(sum(len(e) for e in raw[c])) for c in self.event_cams},
+                      "bytes": lerobot_io.dir_size(partial)}
+            layout.write_json_atomic(partial / "episode.json", record)
+            lerobot_io.fsync_tree(partial)
+            os.replace(partial, final)
+            return record
+        except BaseException:
+            if mc:
+                mc.abort()
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+
+
+# ---- workers ----------------------------------------------------------------------------------
+def _worker(cfg_dict: dict, root: str, tasks, results) -> None:
+    """Worker process: pull episode indices, record them, report frames and finished episodes."""
+    try:
+        rec = EpisodeRecorder(CollectConfig(**cfg_dict), Path(root))
+        while True:
+            try:
+                index = tasks.get_nowait()
+            except queue.Empty:
+                break
+            record = rec.record(index, progress=lambda n: results.put(("frames", n)))
+            results.put(("episode", record))
+    except OSError as exc:
+        results.put(("error", _os_error_message(exc, root)))
+    except Exception as exc:  # reported to the parent, which raises it
+        results.put(("error", f"{type(exc).__name__}: {exc}"))
+    results.put(("exit", None))
+
+
+def _os_error_message(exc: OSError, root) -> str:
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"disk full while writing to {root}: free some space, then run again with --resume"
+    return f"cannot write to {root}: {exc.strerror or exc}"
+
+
+def _warm_imports(cfg: CollectConfig) -> None:
+    """Import the writers' libraries (and compile rosbags' serialisers) once, before forking."""
+    if "lerobot" in cfg.format:
+        import lerobot.datasets.lerobot_dataset  # noqa: F401
+    if "mcap" in cfg.format:
+        from mmds.datasets.mcap_writer import typestore
+
+        ts = typestore()
+        for name in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/JointState",
+                     "tf2_msgs/msg/TFMessage", "std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray",
+                     "std_msgs/msg/Float32", "dvs_msgs/msg/EventArray"):
+            ts.get_msgdef(name)
+
+
+def _run_parallel(cfg: CollectConfig, root: Path, todo: list[int], progress, on_episode) -> None:
+    # fork: workers inherit the imported libraries (lerobot + torch take seconds to import); safe
+    # because the parent opened no OpenGL context (environments render lazily)
+    ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+    _warm_imports(cfg)
+    tasks, results = ctx.Queue(), ctx.Queue()
+    for i in todo:
+        tasks.put(i)
+    n_workers = min(cfg.workers, len(todo))
+    env = os.environ.copy()
+    if "LP_NUM_THREADS" not in os.environ:  # one software-rendering thread per worker's share of cores
+        os.environ["LP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // n_workers))
+    try:
+        procs = [ctx.Process(target=_worker, args=(cfg.to_dict(), str(root), tasks, results), daemon=True)
+                 for _ in range(n_workers)]
+        for p in procs:
+            p.start()
+    finally:
+        os.environ.clear()
+        os.environ.update(env)
+    alive, error = n_workers, None
+    try:
+        while alive:
+            try:
+                kind, payload = results.get(timeout=1.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs):
+                    raise MmdsError("collection workers died unexpectedly: run again with --resume") from None
+                continue
+            if kind == "frames" and progress:
+                progress(payload)
+            elif kind == "episode":
+                on_episode(payload)
+            elif kind == "error":
+                error = error or payload
+                for p in procs:
+                    p.terminate()
+            elif kind == "exit":
+                alive -= 1
+    finally:
+        for p in procs:
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+    if error:
+        raise MmdsError(error if error.startswith(("disk full", "cannot write")) else f"collection failed: {error}")
+
+
+# ---- the command ------------------------------------------------------------------------------
+def _prepare(cfg: CollectConfig, root: Path) -> list[int]:
+    """Check the output folder and return the episode indices still to record."""
+    saved = layout.state_dir(root) / "collect.json"
+    if root.exists() and any(root.iterdir()):
+        if not saved.is_file():
+            raise MmdsError(f"output folder {root} is not empty and holds no mmds collection: choose a new --out")
+        if not cfg.resume:
+            raise MmdsError(f"output folder {root} already holds a collection: add --resume to continue it, "
+                            "or choose a new --out")
+        old = json.loads(saved.read_text())["config"]
+        new = cfg.to_dict()
+        for key in _RESUME_FIXED:
+            if old.get(key) != new.get(key):
+                raise MmdsError(f"--resume: option {key} was {old.get(key)!r} and is now {new.get(key)!r}; "
+                                "resume with the original options")
+        layout.clean_interrupted(root)
+    done = {e["episode_index"] for e in layout.committed_episodes(root)} | set(layout.finished_staged(root))
+    return [i for i in range(cfg.episodes) if i not in done]
+
+
+def _dataset_meta(cfg: CollectConfig, env) -> dict:
+    spec = env.describe()
+    spec["lerobot_fps"] = lerobot_io.lerobot_fps(env.fps)
+    spec["depth_encoding"] = {"codec": "hevc", "pix_fmt": "gray12le", "lossless": True, "depth_min": 0.0,
+                              "depth_max": env.depth_max, "use_log": False}
+    return {"format": "mmds-dataset/1", "spec": spec, "formats": list(cfg.format), "config": cfg.to_dict(),
+            "policy": {"spec": cfg.policy, "noise": cfg.noise}, "command": sys.argv, "versions": versions(),
+            "features": sorted(dataset_features(cfg, env))}
+
+
+def collect(cfg: CollectConfig, progress=None) -> dict:
+    """Record ``cfg.episodes`` episodes into ``cfg.out`` (resuming if asked); returns the summary."""
+    cfg.validate()
+    root = Path(cfg.out)
+    t0 = time.perf_counter()
+    probe = _make_env(cfg)  # validates every env option before anything touches the disk
+    from mmds.policies import make_policy
+
+    make_policy(cfg.policy, probe.action_space, cfg.noise)
+    todo = _prepare(cfg, root)
+    meta = _dataset_meta(cfg, probe)
+    probe.close()
+    try:
+        layout.staging_dir(root).mkdir(parents=True, exist_ok=True)
+        layout.write_json_atomic(layout.state_dir(root) / "collect.json",
+                                 {"config": cfg.to_dict(), "command": sys.argv, "versions": meta["versions"]})
+        frames = 0
+
+        def on_episode(record):
+            nonlocal frames
+            frames += record["frames"]
+
+        if todo and (cfg.workers == 1 or len(todo) == 1):
+            rec = EpisodeRecorder(cfg, root)
+            for i in todo:
+                on_episode(rec.record(i, progress))
+        elif todo:
+            _run_parallel(cfg, root, todo, progress, on_episode)
+        layout.commit(root, meta, "lerobot" in cfg.format, upto=cfg.episodes)
+    except OSError as exc:
+        raise MmdsError(_os_error_message(exc, root)) from None
+    episodes = layout.committed_episodes(root)
+    return {"out": str(root.resolve()), "episodes": len(episodes), "new_episodes": len(todo),
+            "frames": sum(e["frames"] for e in episodes), "new_frames": frames,
+            "bytes": lerobot_io.dir_size(root), "seconds": round(time.perf_counter() - t0, 2),
+            "formats": list(cfg.format)}

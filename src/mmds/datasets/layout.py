@@ -1,0 +1,179 @@
+"""On-disk layout of an mmds dataset folder, staging of episodes, and the crash-safe commit.
+
+::
+
+    DIR/meta/ data/ videos/           the merged LeRobot v3 dataset (``LeRobotDataset(root=DIR)``)
+    DIR/meta/mmds.json                the mmds spec: streams, cameras, condition, config, versions,
+                                      command line, and the list of committed episodes
+    DIR/events/<cam>/episode-XXXXXX.parquet   raw-event sidecar
+    DIR/mcap/episode-XXXXXX.mcap      one ROS 2 MCAP file per episode
+    DIR/.mmds/collect.json            resolved collection config (for --resume)
+    DIR/.mmds/staging/episode-XXXXXX.partial/   an episode being written (ignored, deleted on resume)
+    DIR/.mmds/staging/episode-XXXXXX/ a finished episode not merged yet: its own LeRobot dataset
+                                      (``lerobot/``), sidecar files and MCAP file
+
+An episode becomes finished by one atomic rename of its staging folder, after everything in it
+was fsynced. Committing merges finished episodes into the main dataset: lerobot's aggregation
+writes a new dataset into ``.mmds/merge.tmp``; a journal (``.mmds/swap.json``) then swaps it in
+(old ``meta`` out first, new ``meta`` in last), and any later command rolls an interrupted swap
+forward. The committed episodes are exactly those listed in ``meta/mmds.json``; sidecar and MCAP
+files are hard-linked into place before the swap, so a crash leaves at most orphans that
+``mmds validate --repair`` removes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+from mmds.datasets import lerobot_io
+
+LEROBOT_DIRS = ("data", "videos", "images")
+
+
+def state_dir(root: Path) -> Path:
+    return Path(root) / ".mmds"
+
+
+def staging_dir(root: Path) -> Path:
+    return state_dir(root) / "staging"
+
+
+def episode_name(index: int) -> str:
+    return f"episode-{index:06d}"
+
+
+def mmds_json_path(root: Path) -> Path:
+    return Path(root) / "meta" / "mmds.json"
+
+
+def mcap_path(root: Path, index: int) -> Path:
+    return Path(root) / "mcap" / f"{episode_name(index)}.mcap"
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        json.dump(data, fh, indent=2, default=str)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def read_mmds_json(root: Path) -> dict | None:
+    p = mmds_json_path(root)
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def committed_episodes(root: Path) -> list[dict]:
+    meta = read_mmds_json(root)
+    return list(meta.get("episodes", [])) if meta else []
+
+
+def finished_staged(root: Path) -> dict[int, Path]:
+    """Finished (renamed) staging episodes by index."""
+    out = {}
+    sd = staging_dir(root)
+    if sd.is_dir():
+        for p in sd.iterdir():
+            if p.is_dir() and p.name.startswith("episode-") and not p.name.endswith(".partial"):
+                out[int(p.name.split("-")[1])] = p
+    return dict(sorted(out.items()))
+
+
+def clean_interrupted(root: Path) -> list[str]:
+    """Roll a pending swap forward and delete partial episodes and merge leftovers; returns what was removed."""
+    roll_forward(root)
+    removed = []
+    sd = staging_dir(root)
+    if sd.is_dir():
+        for p in sd.glob("*.partial"):
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p.name)
+    merge = state_dir(root) / "merge.tmp"
+    if merge.exists():
+        shutil.rmtree(merge, ignore_errors=True)
+        removed.append("merge.tmp")
+    for tmp in list(Path(root).glob("mcap/*.tmp")) + list(Path(root).glob("events/*/*.tmp")):
+        tmp.unlink()
+        removed.append(str(tmp.relative_to(root)))
+    return removed
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copy2(src, tmp)
+    os.replace(tmp, dst)
+
+
+def commit(root: Path, meta: dict, has_lerobot: bool, upto: int | None = None) -> list[int]:
+    """Merge the finished staging episodes that extend the committed prefix; returns their indices.
+
+    ``meta`` is the mmds.json content without ``episodes``; the episode list is extended here.
+    Episodes after a gap stay staged (a later resume fills the gap).
+    """
+    root = Path(root)
+    clean_interrupted(root)
+    episodes = committed_episodes(root)
+    staged = finished_staged(root)
+    nxt, new = len(episodes), []
+    while nxt in staged and (upto is None or nxt < upto):
+        new.append(nxt)
+        nxt += 1
+    if not new:
+        return []
+    infos = [json.loads((staged[i] / "episode.json").read_text()) for i in new]
+    for i, info in zip(new, infos, strict=True):
+        for cam in info.get("event_cameras", []):
+            _link(staged[i] / "events" / f"{cam}.parquet", root / "events" / cam / f"{episode_name(i)}.parquet")
+        if info.get("mcap"):
+            _link(staged[i] / f"{episode_name(i)}.mcap", mcap_path(root, i))
+    full_meta = dict(meta, episodes=episodes + infos)
+    if has_lerobot:
+        merge = state_dir(root) / "merge.tmp"
+        sources = ([root] if episodes else []) + [staged[i] / "lerobot" for i in new]
+        lerobot_io.aggregate(sources, merge)
+        write_json_atomic(merge / "meta" / "mmds.json", full_meta)
+        lerobot_io.fsync_tree(merge)
+        write_json_atomic(state_dir(root) / "swap.json", {"new": str(merge)})
+        roll_forward(root)
+    else:
+        write_json_atomic(mmds_json_path(root), full_meta)
+    for i in new:
+        shutil.rmtree(staged[i], ignore_errors=True)
+    return new
+
+
+def roll_forward(root: Path) -> None:
+    """Finish an interrupted swap of a merged dataset into ``root`` (idempotent)."""
+    root = Path(root)
+    journal = state_dir(root) / "swap.json"
+    if not journal.is_file():
+        return
+    new = Path(json.loads(journal.read_text())["new"])
+    old = state_dir(root) / "old"
+    old.mkdir(parents=True, exist_ok=True)
+    if (new / "meta").exists():
+        # the new dataset is not fully in place: first take the old meta out (readers see no dataset),
+        # then swap the data folders, and put the new meta in last
+        if (root / "meta").exists():
+            shutil.rmtree(old / "meta", ignore_errors=True)
+            os.replace(root / "meta", old / "meta")
+        for name in LEROBOT_DIRS:
+            if (new / name).exists():
+                if (root / name).exists():
+                    shutil.rmtree(old / name, ignore_errors=True)
+                    os.replace(root / name, old / name)
+                os.replace(new / name, root / name)
+        os.replace(new / "meta", root / "meta")
+    shutil.rmtree(old, ignore_errors=True)
+    shutil.rmtree(new, ignore_errors=True)
+    journal.unlink()
