@@ -147,6 +147,84 @@ def collect(
 
 
 @app.command()
+def info(
+    root: Annotated[str, typer.Argument(help="Dataset folder.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the full description as JSON.")] = False,
+) -> None:
+    """Streams, episodes, frames, size on disk, condition and spec of a dataset."""
+    import json
+
+    from mmds.datasets.info import dataset_info
+
+    d = dataset_info(root)
+    if as_json:
+        out.print_json(json.dumps(d, default=str))
+        return
+    out.print(f"[bold]{d['root']}[/]  {d['env']} · condition {d['condition']} · profile {d['profile']} · "
+              f"{d['fps']:g} fps (LeRobot {d['lerobot_fps']}) · {', '.join(d['formats'])}")
+    out.print(f"{d['episodes']} episodes, {d['frames']} frames, {d['events']} events, "
+              f"{d['bytes'] / 2**20:.1f} MiB (" + ", ".join(f"{k} {v / 2**20:.1f}" for k, v in
+                                                      d["bytes_by_part"].items()) + ")")
+    table = Table(title="streams")
+    for col in ("key", "modality", "shape", "dtype", "unit"):
+        table.add_column(col)
+    for st in d["streams"]:
+        table.add_row(st["key"], st["modality"], "x".join(map(str, st["shape"])), st["dtype"], st["unit"])
+    out.print(table)
+    for cam in d["cameras"]:
+        K = cam["K"]
+        out.print(f"camera {cam['name']}: {cam['width']}x{cam['height']}, fovy {cam['fovy_deg']:g} deg, "
+                  f"fx=fy={K[0][0]:.2f}, cx={K[0][2]:.1f}, cy={K[1][2]:.1f}")
+    if d["unmerged_episodes"]:
+        out.print(f"[yellow]{len(d['unmerged_episodes'])} finished episodes are not merged yet: "
+                  "run `mmds collect --resume`[/]")
+
+
+@app.command()
+def validate(
+    root: Annotated[str, typer.Argument(help="Dataset folder.")],
+    repair: Annotated[bool, typer.Option("--repair", help="Finish or discard interrupted work and truncate to "
+                                         "the longest valid prefix of episodes.")] = False,
+) -> None:
+    """Check a dataset against its meta/mmds.json (exit 1 when anything is wrong)."""
+    from mmds.datasets import validate as V
+
+    if repair:
+        result = V.repair(root)
+        out.print(f"repaired: merged {len(result['merged'])} staged episodes, kept {result['kept_episodes']} "
+                  f"episodes, removed {len(result['removed'])} leftovers")
+        report = result["report"]
+    else:
+        report = V.validate(root).to_dict()
+    for w in report["warnings"]:
+        out.print(f"[yellow]warning:[/] {w}")
+    for e in report["errors"]:
+        out.print(f"[red]error:[/] {e}")
+    if report["ok"]:
+        out.print(f"[bold green]valid[/]: {report['episodes']} episodes, {report['frames']} frames")
+    else:
+        bad = report["first_bad_episode"]
+        out.print(f"[bold red]invalid[/]: {len(report['errors'])} problems"
+                  + (f"; episodes from {bad} on are affected" if bad is not None else "")
+                  + ("" if repair else " (`mmds validate --repair` truncates to the valid prefix)"))
+        raise typer.Exit(1)
+
+
+@app.command()
+def view(
+    root: Annotated[str, typer.Argument(help="Dataset folder.")],
+    episode: Annotated[int, typer.Option(help="Episode index.")] = 0,
+    out_dir: Annotated[str, typer.Option("--out", help="Where to write the PNG and MP4 (default DIR/views).")] = "",
+) -> None:
+    """A contact sheet (PNG) and a video (MP4) of every modality of one episode."""
+    from mmds.datasets.view import view as run_view
+
+    r = run_view(root, episode, out_dir or None)
+    out.print(f"contact sheet: {r['contact_sheet']}")
+    out.print(f"video:         {r['video']}  ({r['frames']} frames: {', '.join(r['streams'])})")
+
+
+@app.command()
 def envs() -> None:
     """List the tasks, conditions, event presets and visual profiles."""
     from mmds.envs import CONDITIONS, dmc_tasks

@@ -1,0 +1,35 @@
+"""``mmds info``: what a dataset folder holds, from ``meta/mmds.json`` and the files on disk."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mmds.datasets import layout, lerobot_io
+from mmds.errors import MmdsError
+
+
+def dataset_info(root: str | Path) -> dict:
+    """Streams (shape, dtype, unit), episodes, frames, bytes per part, condition and the full spec."""
+    root = Path(root)
+    meta = layout.read_mmds_json(root)
+    if meta is None:
+        if layout.finished_staged(root) or (layout.state_dir(root) / "collect.json").is_file():
+            raise MmdsError(f"{root} holds an interrupted collection with no committed episode yet: "
+                            "run `mmds collect --resume` (same options) or `mmds validate --repair`")
+        raise MmdsError(f"{root} is not an mmds dataset (no meta/mmds.json): pass the folder given to --out")
+    spec = meta["spec"]
+    episodes = meta.get("episodes", [])
+    parts = {name: lerobot_io.dir_size(root / name) for name in ("data", "videos", "images", "meta", "events", "mcap")
+             if (root / name).exists()}
+    return {
+        "root": str(root.resolve()),
+        "env": spec["env"], "condition": spec["condition"]["name"], "profile": spec["profile"],
+        "fps": spec["fps"], "lerobot_fps": spec.get("lerobot_fps"), "formats": meta.get("formats", []),
+        "episodes": len(episodes), "frames": sum(e["frames"] for e in episodes),
+        "events": sum(sum(e.get("events", {}).values()) for e in episodes),
+        "bytes": sum(parts.values()), "bytes_by_part": parts,
+        "streams": [{k: s[k] for k in ("key", "modality", "shape", "dtype", "unit", "camera")} for s in spec["streams"]],
+        "cameras": spec["cameras"], "policy": meta.get("policy"), "seed": meta["config"]["seed"],
+        "unmerged_episodes": list(layout.finished_staged(root)),
+        "spec": spec,
+    }

@@ -1,0 +1,259 @@
+"""``mmds validate``: check a dataset folder against ``meta/mmds.json``; ``--repair`` truncates it.
+
+Checks: a pending (interrupted) commit; ``meta/mmds.json``; LeRobot schema vs the spec's feature
+list; episodes and frames per episode; video frame counts; timestamps (frame index / fps and the
+exact ``t_ns``, strictly increasing); NaN / inf in float columns; the event sidecar (present,
+frame indices in range, counts as recorded, times inside the episode); every MCAP file readable
+to its end with one message per frame on each image topic and its metadata record; leftovers
+(unmerged or partial episodes, orphan files).
+
+A problem in episode ``k`` makes ``k`` and everything after it invalid: ``repair`` keeps the
+longest valid prefix of episodes (merging finished staged episodes first).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmds.datasets import layout, lerobot_io
+from mmds.datasets.sidecar import read_events, sidecar_path
+
+
+@dataclass
+class Report:
+    """Problems found; ``first_bad_episode`` is the first episode that fails (None if all pass)."""
+
+    root: str
+    errors: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    episodes: int = 0
+    frames: int = 0
+    first_bad_episode: int | None = None
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors
+
+    def bad(self, episode: int | None, message: str) -> None:
+        self.errors.append(message if episode is None else f"episode {episode}: {message}")
+        if episode is not None and (self.first_bad_episode is None or episode < self.first_bad_episode):
+            self.first_bad_episode = episode
+
+    def to_dict(self) -> dict:
+        return {"root": self.root, "ok": self.ok, "episodes": self.episodes, "frames": self.frames,
+                "first_bad_episode": self.first_bad_episode, "errors": self.errors, "warnings": self.warnings}
+
+
+def validate(root: str | Path) -> Report:
+    """Check everything; never writes."""
+    root = Path(root)
+    rep = Report(str(root))
+    if not root.is_dir():
+        rep.bad(None, f"{root} is not a folder")
+        return rep
+    if (layout.state_dir(root) / "swap.json").is_file():
+        rep.bad(None, "an interrupted commit is pending: run `mmds validate --repair` or `mmds collect --resume`")
+    meta = layout.read_mmds_json(root)
+    staged = layout.finished_staged(root)
+    partial = list(layout.staging_dir(root).glob("*.partial")) if layout.staging_dir(root).is_dir() else []
+    if staged:
+        rep.warnings.append(f"{len(staged)} finished episodes are not merged yet (indices {list(staged)[:8]}): "
+                            "run `mmds collect --resume` or `mmds validate --repair`")
+    if partial:
+        rep.warnings.append(f"{len(partial)} partial episodes from an interrupted run will be discarded")
+    if meta is None:
+        rep.bad(None, "no meta/mmds.json: not a committed mmds dataset (interrupted before its first commit? "
+                      "run `mmds collect --resume` or `mmds validate --repair`)")
+        return rep
+    episodes = meta.get("episodes", [])
+    rep.episodes, rep.frames = len(episodes), sum(e["frames"] for e in episodes)
+    for i, e in enumerate(episodes):
+        if e["episode_index"] != i:
+            rep.bad(i, f"listed as episode {e['episode_index']}: episodes must be numbered 0..n-1")
+    if "lerobot" in meta.get("formats", []):
+        _check_lerobot(root, meta, rep)
+    _check_sidecars(root, episodes, rep)
+    if "mcap" in meta.get("formats", []):
+        _check_mcap(root, meta, rep)
+    _check_orphans(root, episodes, rep)
+    return rep
+
+
+def _check_lerobot(root: Path, meta: dict, rep: Report) -> None:
+    episodes = meta["episodes"]
+    try:
+        ds = lerobot_io.open_dataset(root)
+    except Exception as exc:  # any failure to open is a finding, not a crash
+        rep.bad(None, f"LeRobot dataset does not load: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
+        return
+    want = set(meta.get("features", []))
+    have = set(ds.meta.features) - {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+    if want and want != have:
+        rep.bad(None, f"LeRobot features {sorted(have ^ want)} differ from meta/mmds.json")
+    if ds.meta.total_episodes != len(episodes):
+        rep.bad(min(ds.meta.total_episodes, len(episodes)),
+                f"LeRobot has {ds.meta.total_episodes} episodes, meta/mmds.json lists {len(episodes)}")
+    lengths = list(ds.meta.episodes["length"])
+    cols = ds.hf_dataset.with_format("numpy")
+    ep_col, fi_col = np.asarray(cols["episode_index"]), np.asarray(cols["frame_index"])
+    t_col = np.asarray(cols["t_ns"]).reshape(-1) if "t_ns" in ds.meta.features else None
+    floats = [k for k, ft in ds.meta.features.items() if ft["dtype"] in ("float32", "float64")]
+    for e in episodes[: ds.meta.total_episodes]:
+        i = e["episode_index"]
+        if lengths[i] != e["frames"]:
+            rep.bad(i, f"{lengths[i]} LeRobot frames, {e['frames']} recorded")
+            continue
+        rows = np.flatnonzero(ep_col == i)
+        if len(rows) != e["frames"] or not np.array_equal(fi_col[rows], np.arange(e["frames"])):
+            rep.bad(i, "frame indices are not 0..n-1 in order")
+            continue
+        if t_col is not None:
+            t = t_col[rows]
+            if np.any(np.diff(t) <= 0) or t[0] != e["t_ns_first"] or t[-1] != e["t_ns_last"]:
+                rep.bad(i, "t_ns timestamps are not strictly increasing from the recorded first to last")
+        for k in floats:
+            if not np.isfinite(np.asarray(cols[int(rows[0]):int(rows[-1]) + 1][k], dtype=np.float64)).all():
+                rep.bad(i, f"{k} has NaN or inf")
+    _check_videos(root, ds, rep)
+
+
+def _check_videos(root: Path, ds, rep: Report) -> None:
+    import av
+
+    eps = ds.meta.episodes
+    for key in ds.meta.video_keys:
+        need: dict[Path, int] = {}
+        for i in range(ds.meta.total_episodes):
+            path = root / ds.meta.get_video_file_path(i, key)
+            need[path] = need.get(path, 0) + int(eps["length"][i])
+        for path, n in need.items():
+            if not path.is_file():
+                rep.bad(None, f"missing video {path.relative_to(root)}")
+                continue
+            try:
+                with av.open(str(path)) as c:
+                    frames = sum(1 for _ in c.demux(c.streams.video[0]) if _.size)
+            except Exception as exc:  # a truncated or corrupt video
+                rep.bad(None, f"video {path.relative_to(root)} is unreadable ({type(exc).__name__})")
+                continue
+            if frames < n:
+                rep.bad(None, f"video {path.relative_to(root)} has {frames} frames, episodes need {n}")
+
+
+def _check_sidecars(root: Path, episodes: list[dict], rep: Report) -> None:
+    for e in episodes:
+        i = e["episode_index"]
+        for cam in e.get("event_cameras", []):
+            p = sidecar_path(root, cam, i)
+            try:
+                ev, fi = read_events(p)
+            except Exception as exc:
+                rep.bad(i, f"event sidecar {p.relative_to(root)} is missing or unreadable ({type(exc).__name__})")
+                continue
+            if len(ev) != e["events"].get(cam, -1):
+                rep.bad(i, f"event sidecar {cam} has {len(ev)} events, {e['events'].get(cam)} recorded")
+            elif len(ev) and (fi.min() < 0 or fi.max() >= e["frames"] or np.any(np.diff(fi) < 0)):
+                rep.bad(i, f"event sidecar {cam} has frame indices outside 0..{e['frames'] - 1} or out of order")
+            elif len(ev) and (ev["t_ns"].min() < e["t_ns_first"] - 10**10 or ev["t_ns"].max() > e["t_ns_last"]):
+                rep.bad(i, f"event sidecar {cam} has times outside the episode")
+
+
+def _check_mcap(root: Path, meta: dict, rep: Report) -> None:
+    from mcap.reader import make_reader
+
+    for e in meta["episodes"]:
+        i = e["episode_index"]
+        p = layout.mcap_path(root, i)
+        if not p.is_file():
+            rep.bad(i, f"missing {p.relative_to(root)}")
+            continue
+        try:
+            with open(p, "rb") as fh:
+                reader = make_reader(fh)
+                summary = reader.get_summary()
+                if summary is None or summary.statistics is None:
+                    raise ValueError("no summary section (truncated)")
+                counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+                fh.seek(0)
+                n_read = sum(1 for _ in make_reader(fh).iter_messages())
+                fh.seek(0)
+                has_meta = any(m.name == "mmds.episode" for m in make_reader(fh).iter_metadata())
+        except Exception as exc:
+            rep.bad(i, f"{p.relative_to(root)} is not a complete MCAP file ({type(exc).__name__}: {str(exc)[:120]})")
+            continue
+        if n_read != summary.statistics.message_count:
+            rep.bad(i, f"{p.relative_to(root)}: {n_read} messages readable, summary says "
+                       f"{summary.statistics.message_count}")
+        short = [t for t, n in counts.items() if t.endswith("image_raw") and n != e["frames"]]
+        if short:
+            rep.bad(i, f"{p.relative_to(root)}: {short[0]} has {counts[short[0]]} messages for {e['frames']} frames")
+        if not has_meta:
+            rep.bad(i, f"{p.relative_to(root)} lacks its mmds.episode metadata record")
+
+
+def _check_orphans(root: Path, episodes: list[dict], rep: Report) -> None:
+    n = len(episodes)
+    orphans = [p for p in list(root.glob("mcap/episode-*.mcap")) + list(root.glob("events/*/episode-*.parquet"))
+               if int(p.stem.split("-")[1]) >= n]
+    if orphans:
+        rep.warnings.append(f"{len(orphans)} files belong to no committed episode (e.g. "
+                            f"{orphans[0].relative_to(root)}): `--repair` removes them")
+
+
+def repair(root: str | Path) -> dict:
+    """Finish or discard interrupted work and truncate to the longest valid prefix of episodes."""
+    from mmds.datasets.collect import CollectConfig, _dataset_meta, _make_env
+
+    root = Path(root)
+    removed = layout.clean_interrupted(root)
+    saved = layout.state_dir(root) / "collect.json"
+    merged: list[int] = []
+    if layout.finished_staged(root) and saved.is_file():
+        cfg = CollectConfig(**json.loads(saved.read_text())["config"])
+        meta = layout.read_mmds_json(root) or _dataset_meta(cfg, _make_env(cfg))
+        meta = {k: v for k, v in meta.items() if k != "episodes"}
+        merged = layout.commit(root, meta, "lerobot" in cfg.format)
+    rep = validate(root)
+    kept = rep.episodes
+    if rep.first_bad_episode is not None:
+        kept = rep.first_bad_episode
+        _truncate(root, kept)
+    episodes = len(layout.committed_episodes(root))
+    for p in list(root.glob("mcap/episode-*.mcap")) + list(root.glob("events/*/episode-*.parquet")):
+        if int(p.stem.split("-")[1]) >= episodes:
+            p.unlink()
+            removed.append(str(p.relative_to(root)))
+    return {"merged": merged, "kept_episodes": kept, "removed": removed, "report": validate(root).to_dict()}
+
+
+def _truncate(root: Path, keep: int) -> None:
+    """Keep episodes 0..keep-1 (LeRobot part through lerobot's own delete_episodes)."""
+    meta = layout.read_mmds_json(root)
+    n = len(meta["episodes"])
+    if "lerobot" in meta.get("formats", []) and keep < n:
+        from lerobot.datasets.dataset_tools import delete_episodes
+
+        new = layout.state_dir(root) / "merge.tmp"
+        ds = lerobot_io.open_dataset(root)
+        with lerobot_io.quiet_lerobot():
+            if keep == 0:
+                new.mkdir(parents=True)
+            else:
+                delete_episodes(ds, list(range(keep, ds.meta.total_episodes)), output_dir=new,
+                                repo_id=lerobot_io.REPO_ID)
+        meta["episodes"] = meta["episodes"][:keep]
+        layout.write_json_atomic(new / "meta" / "mmds.json", meta)
+        layout.write_json_atomic(layout.state_dir(root) / "swap.json", {"new": str(new)})
+        layout.roll_forward(root)
+        if keep == 0:
+            for name in layout.LEROBOT_DIRS:
+                import shutil
+
+                shutil.rmtree(root / name, ignore_errors=True)
+    else:
+        meta["episodes"] = meta["episodes"][:keep]
+        layout.write_json_atomic(layout.mmds_json_path(root), meta)

@@ -1,0 +1,84 @@
+"""``mmds view``: a contact sheet (PNG) and a video (MP4) of every modality of one episode.
+
+Reads the dataset through plain ``LeRobotDataset`` (decoded video, depth in metres) and the
+event sidecar (event frames rebuilt from raw events), so it shows what a user of the dataset gets.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mmds.datasets import layout, lerobot_io
+from mmds.datasets.features import unflatten
+from mmds.datasets.sidecar import read_events, sidecar_path
+from mmds.errors import MmdsError
+from mmds.sensors.representations import event_frame
+from mmds.spec import StreamSpec
+
+
+def episode_frames(root: Path, episode: int) -> tuple[list[dict], list[StreamSpec], list[float]]:
+    """Every frame of one episode as observation dicts (keys as in the environment)."""
+    meta = layout.read_mmds_json(root)
+    if meta is None:
+        raise MmdsError(f"{root} is not an mmds dataset (no meta/mmds.json)")
+    n = len(meta.get("episodes", []))
+    if not 0 <= episode < n:
+        raise MmdsError(f"--episode {episode} is out of range: the dataset has episodes 0..{n - 1}")
+    if "lerobot" not in meta["formats"]:
+        raise MmdsError("mmds view reads the LeRobot part; this dataset was collected with --format mcap only")
+    streams = [StreamSpec(**(s | {"shape": tuple(s["shape"])})) for s in meta["spec"]["streams"]]
+    ds = lerobot_io.open_dataset(root, episodes=[episode])
+    rec = meta["episodes"][episode]
+    frames, times = [], []
+    events = {c: read_events(sidecar_path(root, c, episode)) for c in rec.get("event_cameras", [])}
+    for i in range(len(ds)):
+        item = ds[i]
+        obs = {}
+        for s in streams:
+            key = s.feature_key
+            if s.modality == "rgb":
+                obs[s.key] = (item[key].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+            elif s.modality == "depth":
+                obs[s.key] = item[key].numpy().squeeze(0)
+            elif s.modality == "segmentation":
+                obs[s.key] = unflatten(item[key].numpy(), ds.meta.features[key])
+            elif s.modality == "events" and s.camera in events:
+                ev, fi = events[s.camera]
+                obs[s.key] = event_frame(ev[fi == i], s.shape[-2], s.shape[-1])
+        frames.append(obs)
+        times.append(float(item["t_ns"].item()) * 1e-9 if "t_ns" in item else float(item["timestamp"]))
+    shown = [s if s.modality != "events" else StreamSpec(s.key, "events", (2, *s.shape[-2:]), "float32", s.unit,
+                                                         s.normaliser, s.camera) for s in streams]
+    return frames, [s for s in shown if s.key in frames[0]], times
+
+
+def view(root: str | Path, episode: int = 0, out: str | Path | None = None, rows: int = 8) -> dict:
+    """Write ``episode-K.png`` (contact sheet) and ``episode-K.mp4`` (all modalities side by side)."""
+    import av
+
+    from mmds.viz import contact_sheet, to_rgb
+
+    root = Path(root)
+    out = Path(out) if out else root / "views"
+    out.mkdir(parents=True, exist_ok=True)
+    frames, streams, times = episode_frames(root, episode)
+    picks = np.linspace(0, len(frames) - 1, num=min(rows, len(frames))).astype(int)
+    sheet = contact_sheet([frames[i] for i in picks], streams, out / f"episode-{episode:06d}.png",
+                          times=[times[i] for i in picks], title=f"{root.name} · episode {episode}")
+    video = out / f"episode-{episode:06d}.mp4"
+    tiles = [np.concatenate([to_rgb(s, f[s.key]) for s in streams], axis=1) for f in frames]
+    h, w = tiles[0].shape[:2]
+    fps = int(round(layout.read_mmds_json(root)["spec"]["fps"]))
+    with av.open(str(video), "w") as c:
+        st = c.add_stream("libx264", rate=max(fps, 1), options={"crf": "18", "preset": "veryfast"})
+        st.width, st.height, st.pix_fmt = w + w % 2, h + h % 2, "yuv420p"
+        for tile in tiles:
+            tile = np.pad(tile, ((0, h % 2), (0, w % 2), (0, 0)))
+            for p in st.encode(av.VideoFrame.from_ndarray(tile, format="rgb24")):
+                c.mux(p)
+        for p in st.encode():
+            c.mux(p)
+    return {"contact_sheet": str(sheet), "video": str(video), "frames": len(frames),
+            "streams": [s.key for s in streams]}
