@@ -22,8 +22,8 @@ app = typer.Typer(
     add_completion=False,
     help="Multi-modal datasets and representation pretraining for visual RL.",
 )
-console = Console(stderr=True)
-out = Console()
+console = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
 
 
 def _csv(value: str) -> tuple[str, ...]:

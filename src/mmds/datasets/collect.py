@@ -8,8 +8,10 @@ order (see :mod:`mmds.datasets.layout` for the crash-safe commit).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
+import gc
 import json
 import multiprocessing as mp
 import os
@@ -24,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mmds.datasets import layout, lerobot_io
-from mmds.datasets.features import lerobot_features, to_frame
+from mmds.datasets.features import RGB_STORAGE, lerobot_features, to_frame
 from mmds.datasets.sidecar import write_events
 from mmds.errors import MmdsError
 from mmds.versions import versions
@@ -70,6 +72,10 @@ class CollectConfig:
             raise MmdsError("--episodes and --max-steps must be at least 1")
         if self.workers < 1:
             raise MmdsError(f"--workers must be at least 1, got {self.workers}")
+        if self.codec not in lerobot_io.CODECS:
+            raise MmdsError(f"unknown video codec {self.codec!r}: choose one of {', '.join(lerobot_io.CODECS)}")
+        if self.rgb_storage not in RGB_STORAGE:
+            raise MmdsError(f"unknown --rgb-storage {self.rgb_storage!r}: choose video or image")
         bad = [f for f in self.format if f not in FORMATS]
         if bad or not self.format:
             raise MmdsError(f"unknown --format {bad[0] if bad else ''!r}: choose lerobot, mcap or lerobot,mcap")
@@ -193,8 +199,12 @@ class EpisodeRecorder:
             os.replace(partial, final)
             return record
         except BaseException:
-            if mc:
-                mc.abort()
+            for cleanup in (mc.abort if mc else None, lr.abort if lr else None):
+                if cleanup:
+                    with contextlib.suppress(Exception):
+                        cleanup()
+            lr = mc = cleanup = None  # lerobot flushes metadata when its objects are collected:
+            gc.collect()  # let that happen before the folder goes
             shutil.rmtree(partial, ignore_errors=True)
             raise
 
@@ -211,17 +221,29 @@ def _worker(cfg_dict: dict, root: str, tasks, results) -> None:
                 break
             record = rec.record(index, progress=lambda n: results.put(("frames", n)))
             results.put(("episode", record))
-    except OSError as exc:
-        results.put(("error", _os_error_message(exc, root)))
     except Exception as exc:  # reported to the parent, which raises it
-        results.put(("error", f"{type(exc).__name__}: {exc}"))
+        msg = _os_error_message(exc, root) if isinstance(exc, OSError) or _disk_full(exc) else \
+            f"{type(exc).__name__}: {exc}"
+        results.put(("error", msg))
     results.put(("exit", None))
 
 
-def _os_error_message(exc: OSError, root) -> str:
-    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+def _disk_full(exc: BaseException | None) -> bool:
+    """True when ``exc`` or anything in its cause chain is "no space left" (libraries wrap it)."""
+    seen = 0
+    while exc is not None and seen < 10:
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if "No space left on device" in str(exc) or "Disk quota exceeded" in str(exc):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
+
+
+def _os_error_message(exc: BaseException, root) -> str:
+    if _disk_full(exc):
         return f"disk full while writing to {root}: free some space, then run again with --resume"
-    return f"cannot write to {root}: {exc.strerror or exc}"
+    return f"cannot write to {root}: {getattr(exc, 'strerror', None) or exc}"
 
 
 def _warm_imports(cfg: CollectConfig) -> None:
@@ -239,9 +261,13 @@ def _warm_imports(cfg: CollectConfig) -> None:
 
 
 def _run_parallel(cfg: CollectConfig, root: Path, todo: list[int], progress, on_episode) -> None:
-    # fork: workers inherit the imported libraries (lerobot + torch take seconds to import); safe
-    # because the parent opened no OpenGL context (environments render lazily)
-    ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+    # fork: workers inherit the imported libraries (lerobot + torch take seconds to import). Only
+    # safe while this process has no OpenGL context (environments render lazily; the CLI's parent
+    # never renders); otherwise spawn fresh interpreters.
+    from mmds.envs import renderer
+
+    fork_ok = sys.platform.startswith("linux") and not renderer.gl_context_opened
+    ctx = mp.get_context("fork" if fork_ok else "spawn")
     _warm_imports(cfg)
     tasks, results = ctx.Queue(), ctx.Queue()
     for i in todo:
@@ -346,8 +372,12 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
         elif todo:
             _run_parallel(cfg, root, todo, progress, on_episode)
         layout.commit(root, meta, "lerobot" in cfg.format, upto=cfg.episodes)
-    except OSError as exc:
-        raise MmdsError(_os_error_message(exc, root)) from None
+    except MmdsError:
+        raise
+    except Exception as exc:
+        if isinstance(exc, OSError) or _disk_full(exc):
+            raise MmdsError(_os_error_message(exc, root)) from None
+        raise
     episodes = layout.committed_episodes(root)
     return {"out": str(root.resolve()), "episodes": len(episodes), "new_episodes": len(todo),
             "frames": sum(e["frames"] for e in episodes), "new_frames": frames,

@@ -103,6 +103,23 @@ class EpisodeDataset:
             self.ds.save_episode()
             self.ds.finalize()
 
+    def abort(self) -> None:
+        """Stop the encoder threads and close writers (before the episode's folder is deleted)."""
+        with contextlib.suppress(Exception):
+            self.ds.writer.cancel_pending_videos()
+        with contextlib.suppress(Exception):
+            self.ds.writer.close_writer()
+        # lerobot's metadata flushes its buffer when garbage-collected (a safety net): an aborted
+        # episode must not be flushed into its deleted folder later, so drop the buffer now
+        meta = self.ds.meta
+        with contextlib.suppress(Exception):
+            meta._metadata_buffer.clear()
+            writer = getattr(meta, "_pq_writer", None)
+            if writer is not None:
+                writer.close()
+            meta._pq_writer = None
+            meta._finalized = True
+
 
 @contextlib.contextmanager
 def _stderr_to_file():

@@ -240,8 +240,12 @@ class EpisodeMcapWriter:
         return self.path.stat().st_size
 
     def abort(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        """Drop the unfinished file (closing may itself fail on a full disk)."""
+        try:
+            if not self._fh.closed:
+                self._fh.close()
+        except OSError:
+            pass
         self.tmp.unlink(missing_ok=True)
 
 
@@ -252,7 +256,7 @@ def joint_layout(physics) -> tuple[list[str], list[int], list[int]]:
     m = physics.model
     names, qpos, qvel = [], [], []
     for j in range(m.njnt):
-        if m.jnt_type[j] in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+        if int(m.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
             names.append(m.id2name(j, "joint") or f"joint{j}")
             qpos.append(int(m.jnt_qposadr[j]))
             qvel.append(int(m.nq + m.jnt_dofadr[j]))

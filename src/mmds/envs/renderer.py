@@ -30,6 +30,8 @@ from dm_control.mujoco import wrapper  # noqa: E402
 from mmds.errors import choose  # noqa: E402
 
 PROFILES = ("fast", "standard")
+#: Set once this process has opened an OpenGL context: a process with one must not fork workers.
+gl_context_opened = False
 _FAST_FLAGS_OFF = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
 
 
@@ -70,6 +72,8 @@ class OnePassRenderer:
     """Renders fixed cameras of one dm_control ``Physics`` into reused buffers."""
 
     def __init__(self, physics, camera_ids: list[int], height: int, width: int, profile: str = "fast"):
+        global gl_context_opened
+        gl_context_opened = True
         self.physics = physics
         self.height, self.width = int(height), int(width)
         self.profile = profile
