@@ -4,7 +4,6 @@ import json
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 
 import mmds
@@ -24,29 +23,31 @@ def test_version_and_help():
 
 
 def test_demo_records_every_stream(tmp_path):
+    from mmds.datasets.lerobot_io import open_dataset
+
     out = tmp_path / "demo"
     r = mmds_cli("demo", "--out", str(out), "--episodes", "2", "--max-steps", "6", "--size", "48",
                  "--cameras", "fixed,lookatcart")
     assert r.returncode == 0, r.stderr
-    assert f"dataset:       {out}" in r.stdout and "contact sheet:" in r.stdout
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["episodes"] == 2 and summary["frames"] == 12
-    run = json.loads((out / "run.json").read_text())
-    assert run["versions"]["mujoco"] == "4.0.1" and run["command"][1:3] == ["demo", "--out"]
-    assert run["config"]["seed"] == 0 and run["spec"]["condition"]["name"] == "normal"
-    assert (out / "contact_sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    ep = np.load(out / "episodes" / "episode_000001.npz")
-    assert ep["images.lookatcart"].shape == (6, 48, 48, 3) and ep["images.fixed_depth"].dtype == np.float32
-    assert ep["events.fixed"].shape == (6, 5, 48, 48) and ep["action"].shape == (6, 1)
-    raw, idx = ep["events_raw.fixed"], ep["events_raw.fixed.frame_index"]
-    assert len(raw) == len(idx) > 0 and idx.max() <= 5
-    np.testing.assert_allclose(ep["events.fixed"].sum(axis=(1, 2, 3)), np.bincount(idx, weights=raw["p"], minlength=6),
-                               atol=1e-3)
-    assert not list(out.rglob("*.partial"))
+    assert f"dataset:       {out / 'dataset'}" in r.stdout and "contact sheet:" in r.stdout
+    summary = json.loads((out / "demo.json").read_text())
+    assert summary["episodes"] == 2 and summary["frames"] == 12 and summary["versions"]["mujoco"] == "4.0.1"
+    meta = json.loads((out / "dataset" / "meta" / "mmds.json").read_text())
+    assert meta["config"]["seed"] == 0 and meta["spec"]["condition"]["name"] == "normal"
+    assert meta["command"][1:3] == ["demo", "--out"]
+    assert (out / "episode-000000.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "episode-000000.mp4").stat().st_size > 0
+    ds = open_dataset(out / "dataset")
+    item = ds[7]
+    assert item["observation.images.lookatcart"].shape == (3, 48, 48)
+    assert item["observation.images.fixed_depth"].shape == (1, 48, 48)
+    assert sorted(p.name for p in (out / "dataset" / "mcap").iterdir()) == ["episode-000000.mcap",
+                                                                          "episode-000001.mcap"]
+    assert (out / "dataset" / "events" / "lookatcart" / "episode-000001.parquet").is_file()
     # idempotent: running again replaces the earlier demo
     assert mmds_cli("demo", "--out", str(out), "--episodes", "1", "--max-steps", "3", "--size", "32").returncode == 0
-    assert json.loads((out / "summary.json").read_text())["frames"] == 3
-    assert not (out / "episodes" / "episode_000001.npz").exists()
+    assert json.loads((out / "demo.json").read_text())["frames"] == 3
+    assert not (out / "dataset" / "mcap" / "episode-000001.mcap").exists()
 
 
 @pytest.mark.parametrize(("args", "message"), [

@@ -63,7 +63,7 @@ def demo(
     profile: Annotated[str, typer.Option(help="Visual profile: fast or standard.")] = "fast",
     events: Annotated[str, typer.Option(help="Event-simulator preset.")] = "carla-default",
 ) -> None:
-    """Record a short multi-modal episode set (random policy) and show where it went."""
+    """Record a short multi-modal episode set (random policy) with `collect`, then `view` it."""
     from mmds.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(
@@ -82,12 +82,12 @@ def demo(
     with LazyBar(episodes * max_steps, "frames", "recording", console) as advance:
         summary = run_demo(cfg, progress=advance)
     mb = summary["bytes"] / 2**20
-    out.print(
-        f"[bold green]recorded[/] {summary['episodes']} episodes, {summary['frames']} frames, "
-        f"{mb:.1f} MiB in {summary['seconds']:.1f} s"
-    )
-    out.print(f"dataset:       {summary['out']}")
+    out.print(f"[bold green]recorded[/] {summary['episodes']} episodes, {summary['frames']} frames, "
+              f"{mb:.1f} MiB in {summary['seconds']:.1f} s (LeRobot v3 + ROS 2 MCAP)")
+    out.print(f"dataset:       {summary['dataset']}")
     out.print(f"contact sheet: {summary['contact_sheet']}")
+    out.print(f"video:         {summary['video']}")
+    out.print(f"next:          mmds info {summary['dataset']}")
 
 
 @app.command()
