@@ -19,8 +19,6 @@ import logging
 import os
 from pathlib import Path
 
-import numpy as np
-
 from mmds.errors import MmdsError
 
 REPO_ID = "mmds/dataset"
@@ -173,8 +171,3 @@ def fsync_tree(path: Path) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
-
-
-def episode_array(ds, key: str) -> np.ndarray:
-    """A non-video column of a LeRobot dataset as a stacked NumPy array."""
-    return np.stack([np.asarray(v) for v in ds.hf_dataset[key]])
