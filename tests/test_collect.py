@@ -366,3 +366,32 @@ def test_policies_ou_checkpoint_and_noise(tmp_path):
     cfg = CollectConfig(out=str(tmp_path / "ds"), policy=str(path), modalities=("state",), episodes=1, max_steps=4,
                         format=("mcap",))
     assert collect(cfg)["frames"] == 4
+
+
+def test_fast_merge_equals_lerobot_aggregate(tmp_path):
+    """The commit's fast path gives what lerobot's own aggregate_datasets gives: rows, frames, stats."""
+    from mmds.datasets.collect import EpisodeRecorder
+    from mmds.datasets.fast_merge import merge_episodes
+    from mmds.datasets.lerobot_io import aggregate
+
+    cfg = CollectConfig(out=str(tmp_path / "st"), **dict(BASE, episodes=3))
+    rec = EpisodeRecorder(cfg, tmp_path / "st")
+    for i in range(3):
+        rec.record(i)
+    srcs = [p / "lerobot" for p in layout.finished_staged(tmp_path / "st").values()]
+    merge_episodes(None, srcs[:2], tmp_path / "fast1")
+    merge_episodes(tmp_path / "fast1", srcs[2:], tmp_path / "fast")  # appending to a merged dataset
+    aggregate(srcs, tmp_path / "ref")
+    a, b = open_dataset(tmp_path / "ref"), open_dataset(tmp_path / "fast")
+    assert a.meta.total_episodes == b.meta.total_episodes == 3 and len(a) == len(b) == 18
+    for col in a.hf_dataset.column_names:
+        np.testing.assert_array_equal(np.stack(a.hf_dataset[col]), np.stack(b.hf_dataset[col]), err_msg=col)
+    for i in (0, 6, 11, 17):
+        for k, v in a[i].items():
+            if hasattr(v, "numpy"):
+                np.testing.assert_array_equal(v.numpy(), b[i][k].numpy(), err_msg=f"{i} {k}")
+    sa = json.loads((tmp_path / "ref" / "meta" / "stats.json").read_text())
+    sb = json.loads((tmp_path / "fast" / "meta" / "stats.json").read_text())
+    for k in sa:
+        for s in sa[k]:
+            np.testing.assert_allclose(np.array(sa[k][s], float), np.array(sb[k][s], float), rtol=1e-5, atol=1e-6)

@@ -13,8 +13,9 @@
                                       (``lerobot/``), sidecar files and MCAP file
 
 An episode becomes finished by one atomic rename of its staging folder, after everything in it
-was fsynced. Committing merges finished episodes into the main dataset: lerobot's aggregation
-writes a new dataset into ``.mmds/merge.tmp``; a journal (``.mmds/swap.json``) then swaps it in
+was fsynced. Committing merges finished episodes into the main dataset: :mod:`fast_merge`
+(same result as lerobot's ``aggregate_datasets``, tested, ~50x faster) writes a new dataset into
+``.mmds/merge.tmp``; a journal (``.mmds/swap.json``) then swaps it in
 (old ``meta`` out first, new ``meta`` in last), and any later command rolls an interrupted swap
 forward. The committed episodes are exactly those listed in ``meta/mmds.json``; sidecar and MCAP
 files are hard-linked into place before the swap, so a crash leaves at most orphans that
@@ -28,7 +29,7 @@ import os
 import shutil
 from pathlib import Path
 
-from mmds.datasets import lerobot_io
+from mmds.datasets import fast_merge, lerobot_io
 
 LEROBOT_DIRS = ("data", "videos", "images")
 
@@ -139,8 +140,7 @@ def commit(root: Path, meta: dict, has_lerobot: bool, upto: int | None = None) -
     full_meta = dict(meta, episodes=episodes + infos)
     if has_lerobot:
         merge = state_dir(root) / "merge.tmp"
-        sources = ([root] if episodes else []) + [staged[i] / "lerobot" for i in new]
-        lerobot_io.aggregate(sources, merge)
+        fast_merge.merge_episodes(root if episodes else None, [staged[i] / "lerobot" for i in new], merge)
         write_json_atomic(merge / "meta" / "mmds.json", full_meta)
         lerobot_io.fsync_tree(merge)
         write_json_atomic(state_dir(root) / "swap.json", {"new": str(merge)})
