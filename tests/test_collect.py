@@ -93,7 +93,7 @@ def test_plain_lerobot_reads_it_back(dataset):
         for obs, info, action, reward in replay(cfg, ep):
             f = {k: np.asarray(v) for k, v in dump["frames"][str(row)].items()}
             rgb = (f["observation.images.fixed"].transpose(1, 2, 0) * 255).round()
-            assert np.abs(rgb - obs["images.fixed"]).mean() < 8  # lossy AV1: bounded, not exact
+            assert np.abs(rgb - obs["images.fixed"]).mean() < 8  # lossy video: bounded, not exact
             depth, ref = f["observation.images.fixed_depth"][0], obs["images.fixed_depth"]
             inside = ref < depth_max
             assert inside.mean() > 0.3 and np.abs(depth[inside] - ref[inside]).max() <= 0.002

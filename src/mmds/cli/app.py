@@ -116,7 +116,7 @@ def collect(
     events: Annotated[str, typer.Option(help="Event-simulator preset (see `mmds envs`).")] = "carla-default",
     event_tensor: Annotated[bool, typer.Option("--event-tensor", help="Also store the event voxel grids "
                                                "(raw events always go to the sidecar).")] = False,
-    codec: Annotated[str, typer.Option(help="RGB video codec: libsvtav1, h264 or hevc.")] = "libsvtav1",
+    codec: Annotated[str, typer.Option(help="RGB video codec: h264 (fast on CPU), libsvtav1 or hevc.")] = "h264",
     rgb_storage: Annotated[str, typer.Option("--rgb-storage", help="video, or image (lossless PNG).")] = "video",
     config: Annotated[str, typer.Option("--config", help="YAML or TOML file with any of these options; "
                                         "options given on the command line win.")] = "",

@@ -60,7 +60,7 @@ class CollectConfig:
     events: str = "carla-default"
     event_repr: str = "voxel"
     event_tensor: bool = False
-    codec: str = "libsvtav1"
+    codec: str = "h264"
     rgb_storage: str = "video"
     action_repeat: int | None = None
     event_subframes: bool = False

@@ -63,7 +63,10 @@ def encoders(codec: str, depth_max: float, crf: int | None = None):
 
     if codec not in CODECS:
         raise MmdsError(f"unknown video codec {codec!r}: choose one of {', '.join(CODECS)}")
-    rgb = RGBEncoderConfig(vcodec=codec, video_backend="pyav", **({"crf": crf} if crf is not None else {}))
+    extra = {"crf": crf} if crf is not None else {}
+    if codec in ("h264", "hevc"):
+        extra["preset"] = "veryfast"  # x264/x265's default "medium" costs ~3x the CPU at these sizes
+    rgb = RGBEncoderConfig(vcodec=codec, video_backend="pyav", **extra)
     # lossless output does not depend on the preset: ultrafast only trades file size for speed
     depth = DepthEncoderConfig(depth_min=0.0, depth_max=float(depth_max), use_log=False, video_backend="pyav",
                                preset="ultrafast", extra_options={"x265-params": "lossless=1:log-level=error"})
