@@ -395,3 +395,16 @@ def test_fast_merge_equals_lerobot_aggregate(tmp_path):
     for k in sa:
         for s in sa[k]:
             np.testing.assert_allclose(np.array(sa[k][s], float), np.array(sb[k][s], float), rtol=1e-5, atol=1e-6)
+
+
+def test_info_view_validate_errors_name_the_problem(dataset, tmp_path):
+    from mmds.datasets.info import dataset_info
+    from mmds.datasets.view import view
+
+    with pytest.raises(MmdsError, match=r"is not an mmds dataset \(no meta/mmds.json\): pass the folder given to"):
+        dataset_info(tmp_path)
+    _, root, _ = dataset
+    with pytest.raises(MmdsError, match="--episode 5 is out of range: the dataset has episodes 0..1"):
+        view(root, episode=5)
+    rep = validate(tmp_path / "missing")
+    assert not rep.ok and rep.errors == [f"{tmp_path / 'missing'} is not a folder"]
