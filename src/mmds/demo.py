@@ -13,44 +13,25 @@ Running it again replaces an earlier demo in the same folder.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 from mmds.errors import MmdsError
 
 
-@dataclass
-class DemoConfig:
-    """Options of :func:`run_demo` (the CLI's ``mmds demo`` options)."""
-
-    out: str = "runs/demo"
-    env: str = "dmc:cartpole-swingup"
-    modalities: tuple[str, ...] = ("rgb", "depth", "segmentation", "events", "state")
-    cameras: tuple[str, ...] = ("fixed",)
-    size: int = 84
-    episodes: int = 2
-    max_steps: int = 50
-    condition: str = "normal"
-    seed: int = 0
-    profile: str = "fast"
-    events: str = "carla-default"
-
-
-def run_demo(cfg: DemoConfig, progress=None) -> dict:
-    """Collect ``cfg.episodes`` random-policy episodes, view episode 0; returns the summary."""
-    from mmds.datasets.collect import CollectConfig, collect
+def run_demo(cfg, progress=None) -> dict:
+    """Collect episodes with ``cfg`` (a :class:`~mmds.datasets.collect.CollectConfig` whose ``out``
+    is the demo folder; the dataset goes to ``out/dataset``), view episode 0; returns the summary."""
+    from mmds.datasets.collect import collect
     from mmds.datasets.layout import write_json_atomic
     from mmds.datasets.view import view
     from mmds.envs import make_env
     from mmds.versions import versions
 
     out = Path(cfg.out)
-    ccfg = CollectConfig(env=cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.size,
-                         episodes=cfg.episodes, max_steps=cfg.max_steps, condition=cfg.condition, seed=cfg.seed,
-                         profile=cfg.profile, events=cfg.events, format=("lerobot", "mcap"),
-                         out=str(out / "dataset")).validate()
+    ccfg = dataclasses.replace(cfg, out=str(out / "dataset"), format=("lerobot", "mcap"), resume=False).validate()
     make_env(cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.size, condition=cfg.condition,
              profile=cfg.profile, events=cfg.events)  # every option checked before anything is deleted
     if out.exists() and any(out.iterdir()):

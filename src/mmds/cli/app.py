@@ -64,9 +64,10 @@ def demo(
     events: Annotated[str, typer.Option(help="Event-simulator preset.")] = "carla-default",
 ) -> None:
     """Record a short multi-modal episode set (random policy) with `collect`, then `view` it."""
-    from mmds.demo import DemoConfig, run_demo
+    from mmds.datasets.collect import CollectConfig
+    from mmds.demo import run_demo
 
-    cfg = DemoConfig(
+    cfg = CollectConfig(
         out=out_dir,
         env=env,
         modalities=_csv(modalities),
