@@ -6,13 +6,21 @@ Task: cartpole-swingup, RGB + depth + state, 84x84, fast profile, random policy,
   fast profile's model settings and render flags, so the images are the same), and a plain
   ``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize`` loop with default
   settings;
-* mmds, 1 worker; mmds, 2 workers; mmds with ``--format lerobot,mcap``.
+* mmds, 1 worker; mmds, 2 workers; mmds with ``--format lerobot,mcap``; and mmds, 1 worker
+  restricted to one core (``sched_setaffinity``), the baseline for per-core worker scaling.
+
+A worker's video-encoder threads run beside its main thread, so 1 unpinned worker already uses
+more than one core: on a machine with C cores, 2 workers can be at most ``C / cores_used(1 worker)``
+times faster than 1. Each variant prints the cores it used (CPU seconds per wall second,
+worker processes included) so the scaling figure can be read against that ceiling.
 
 Each variant runs in a fresh child process that imports everything first and times only the
 collection (imports of torch + lerobot take ~10 s here and would swamp the figures). Rounds are
 interleaved; medians are reported, plus bytes per frame of each output.
 
-    MUJOCO_GL=egl .venv/bin/python benchmarks/bench_collect.py [--episodes 4] [--steps 100] [--rounds 3]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/bench_collect.py [--episodes 10] [--steps 100] [--rounds 3]
+
+(10 episodes of 100 frames is ``mmds collect``'s default size.)
 """
 
 from __future__ import annotations
@@ -96,26 +104,33 @@ def child(args) -> None:
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import cost is not part of the measurement)
 
     import mmds.datasets.collect  # noqa: F401
+    import mmds.envs.dmc  # noqa: F401
     from mmds.datasets.mcap_writer import typestore
 
     typestore()
     out = Path(args.out)
+    cpu0 = os.times()
+    if args.variant == "mmds_1w_1core":
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     if args.variant == "naive":
         r = naive(out, args.episodes, args.steps)
     else:
         workers, formats = {"mmds_1w": (1, ("lerobot",)), "mmds_2w": (2, ("lerobot",)),
-                            "mmds_1w_mcap": (1, ("lerobot", "mcap"))}[args.variant]
+                            "mmds_1w_mcap": (1, ("lerobot", "mcap")), "mmds_1w_1core": (1, ("lerobot",))}[args.variant]
         r = mmds_run(out, args.episodes, args.steps, workers, formats)
+    cpu1 = os.times()
+    cpu = sum(getattr(cpu1, k) - getattr(cpu0, k) for k in ("user", "system", "children_user", "children_system"))
+    r["cores_used"] = cpu / r["seconds"]  # CPU seconds per wall second, worker processes included
     r.update(sizes(out))
     print("RESULT " + json.dumps(r))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--variants", default="naive,mmds_1w,mmds_2w,mmds_1w_mcap")
+    ap.add_argument("--variants", default="naive,mmds_1w,mmds_2w,mmds_1w_mcap,mmds_1w_1core")
     ap.add_argument("--out", default="")
     ap.add_argument("--child", dest="variant", default="")
     args = ap.parse_args()
@@ -139,21 +154,34 @@ def main() -> None:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     fps = {v: statistics.median(x["frames"] / x["seconds"] for x in rs) for v, rs in results.items()}
+    cores = {v: statistics.median(x["cores_used"] for x in rs) for v, rs in results.items()}
     print(f"cartpole-swingup RGB+depth+state 84x84, {args.episodes} episodes x {args.steps} frames, "
           f"median of {args.rounds} rounds, {platform.node()} ({os.cpu_count()} cpus)")
     for v in variants:
         r0 = results[v][0]
-        print(f"  {v:14s} {fps[v]:8.1f} frames/s   lerobot {r0['lerobot'] / r0['frames']:8.0f} B/frame"
+        print(f"  {v:14s} {fps[v]:8.1f} frames/s   {cores[v]:4.2f} cores   "
+              f"lerobot {r0['lerobot'] / r0['frames']:8.0f} B/frame"
               + (f"   mcap {r0['mcap'] / r0['frames']:8.0f} B/frame" if r0["mcap"] else ""))
+
+    def ratio(a: str, b: str) -> str:
+        """Ratio of medians, and the median of per-round ratios (rounds are interleaved, so pairing
+        them cancels the slow drifts of a shared machine)."""
+        paired = statistics.median(x["frames"] / x["seconds"] / (y["frames"] / y["seconds"])
+                                   for x, y in zip(results[a], results[b], strict=True))
+        return f"{fps[a] / fps[b]:.2f} (paired {paired:.2f})"
+
     if "naive" in fps and "mmds_1w" in fps:
-        print(f"  mmds 1 worker / naive       = {fps['mmds_1w'] / fps['naive']:.2f}  (goal >= 5)")
+        print(f"  mmds 1 worker / naive       = {ratio('mmds_1w', 'naive')}  (goal >= 5)")
     if "mmds_2w" in fps and "mmds_1w" in fps:
-        print(f"  mmds 2 workers / 1 worker   = {fps['mmds_2w'] / fps['mmds_1w']:.2f}  (goal >= 1.7)")
+        print(f"  mmds 2 workers / 1 worker   = {ratio('mmds_2w', 'mmds_1w')}  (goal >= 1.7; "
+              f"{os.cpu_count()} cpus, 1 worker uses {cores['mmds_1w']:.2f} cores)")
+    if "mmds_2w" in fps and "mmds_1w_1core" in fps:
+        print(f"  2 workers (2 cores) / 1 worker pinned to 1 core = {ratio('mmds_2w', 'mmds_1w_1core')}")
     if "mmds_1w_mcap" in fps and "mmds_1w" in fps:
-        print(f"  lerobot+mcap slowdown       = {100 * (1 - fps['mmds_1w_mcap'] / fps['mmds_1w']):.1f}%  "
-              "(goal <= 15%)")
+        print(f"  lerobot+mcap / lerobot      = {ratio('mmds_1w_mcap', 'mmds_1w')}  (goal >= 0.85, "
+              "i.e. at most 15% slower)")
     if args.out:
-        Path(args.out).write_text(json.dumps({"fps_median": fps, "runs": results}, indent=2))
+        Path(args.out).write_text(json.dumps({"fps_median": fps, "cores_median": cores, "runs": results}, indent=2))
 
 
 if __name__ == "__main__":

@@ -119,6 +119,8 @@ def collect(
                                                "(raw events always go to the sidecar).")] = False,
     codec: Annotated[str, typer.Option(help="RGB video codec: h264 (fast on CPU), libsvtav1 or hevc.")] = "h264",
     rgb_storage: Annotated[str, typer.Option("--rgb-storage", help="video, or image (lossless PNG).")] = "video",
+    writer: Annotated[str, typer.Option(help="LeRobot writer: fast (same files, ~2x less CPU) or lerobot "
+                                        "(LeRobotDataset.add_frame/save_episode).")] = "fast",
     config: Annotated[str, typer.Option("--config", help="YAML or TOML file with any of these options; "
                                         "options given on the command line win.")] = "",
 ) -> None:
@@ -130,7 +132,7 @@ def collect(
               "episodes": episodes, "max_steps": max_steps, "policy": policy, "noise": noise,
               "condition": condition, "seed": seed, "format": _csv(format), "workers": workers, "out": out_dir,
               "resume": resume, "profile": profile, "events": events, "event_tensor": event_tensor,
-              "codec": codec, "rgb_storage": rgb_storage}
+              "codec": codec, "rgb_storage": rgb_storage, "writer": writer}
     if config:
         param_of = {"out": "out_dir"}
         for key, value in load_config_file(config).items():

@@ -26,12 +26,16 @@ from pathlib import Path
 import numpy as np
 
 from mmds.datasets import layout, lerobot_io
+from mmds.datasets.episode_writer import FastEpisodeDataset
 from mmds.datasets.features import RGB_STORAGE, lerobot_features, to_frame
 from mmds.datasets.sidecar import write_events
 from mmds.errors import MmdsError
 from mmds.versions import versions
 
 FORMATS = ("lerobot", "mcap")
+#: LeRobot writers: ``fast`` (:mod:`mmds.datasets.episode_writer`, same files) or lerobot's own
+#: ``LeRobotDataset`` add_frame / save_episode (the reference; always used for PNG image storage).
+WRITERS = ("fast", "lerobot")
 #: Options that must match when resuming (the rest may change: episodes, workers, resume).
 _RESUME_FIXED = ("env", "modalities", "cameras", "size", "max_steps", "policy", "noise", "condition", "seed",
                  "format", "profile", "events", "event_repr", "event_tensor", "codec", "rgb_storage",
@@ -62,6 +66,7 @@ class CollectConfig:
     event_tensor: bool = False
     codec: str = "h264"
     rgb_storage: str = "video"
+    writer: str = "fast"
     action_repeat: int | None = None
     event_subframes: bool = False
     occlusion: float | None = None
@@ -76,6 +81,8 @@ class CollectConfig:
             raise MmdsError(f"unknown video codec {self.codec!r}: choose one of {', '.join(lerobot_io.CODECS)}")
         if self.rgb_storage not in RGB_STORAGE:
             raise MmdsError(f"unknown --rgb-storage {self.rgb_storage!r}: choose video or image")
+        if self.writer not in WRITERS:
+            raise MmdsError(f"unknown --writer {self.writer!r}: choose fast or lerobot")
         bad = [f for f in self.format if f not in FORMATS]
         if bad or not self.format:
             raise MmdsError(f"unknown --format {bad[0] if bad else ''!r}: choose lerobot, mcap or lerobot,mcap")
@@ -131,17 +138,22 @@ def dataset_features(cfg: CollectConfig, env) -> dict:
 class EpisodeRecorder:
     """Runs and writes episodes for one worker (one environment, one renderer)."""
 
-    def __init__(self, cfg: CollectConfig, root: Path):
+    def __init__(self, cfg: CollectConfig, root: Path, env=None):
         from mmds.datasets.mcap_writer import joint_layout
         from mmds.policies import make_policy
 
         self.cfg, self.root = cfg, Path(root)
-        self.env = _make_env(cfg)
+        self.env = env if env is not None else _make_env(cfg)
         self.policy = make_policy(cfg.policy, self.env.action_space, cfg.noise)
         self.features = dataset_features(cfg, self.env)
         self.task = self.env.env_id.split(":", 1)[1]
         self.joints = joint_layout(self.env.physics)
         self.event_cams = [c.name for c in self.env.cameras] if "events" in self.env.modalities else []
+
+    def _lerobot_writer(self, root: Path):
+        cls = FastEpisodeDataset if self.cfg.writer == "fast" and self.cfg.rgb_storage == "video" \
+            else lerobot_io.EpisodeDataset
+        return cls(root, self.env.fps, self.features, self.cfg.codec, self.env.depth_max, self.cfg.max_steps)
 
     def record(self, index: int, progress=None) -> dict:
         """Record episode ``index`` into staging; returns its episode record."""
@@ -156,8 +168,7 @@ class EpisodeRecorder:
         seed = cfg.seed + index
         obs, info = env.reset(seed=seed)
         self.policy.reset(seed)
-        lr = lerobot_io.EpisodeDataset(partial / "lerobot", env.fps, self.features, cfg.codec, env.depth_max,
-                                       cfg.max_steps) if "lerobot" in cfg.format else None
+        lr = self._lerobot_writer(partial / "lerobot") if "lerobot" in cfg.format else None
         mc = EpisodeMcapWriter(partial / f"{name}.mcap", env.cameras, *self.joints,
                                {"episode_index": index, "seed": seed, "env": cfg.env, "condition": cfg.condition,
                                 "fps": env.fps, "spec": env.describe()}) if "mcap" in cfg.format else None
@@ -210,8 +221,9 @@ class EpisodeRecorder:
 
 
 # ---- workers ----------------------------------------------------------------------------------
-def _worker(cfg_dict: dict, root: str, tasks, results) -> None:
+def _worker(cfg_dict: dict, root: str, tasks, results, slot: int = 0, n_workers: int = 1) -> None:
     """Worker process: pull episode indices, record them, report frames and finished episodes."""
+    _pin_to_core(slot, n_workers)
     try:
         rec = EpisodeRecorder(CollectConfig(**cfg_dict), Path(root))
         while True:
@@ -226,6 +238,17 @@ def _worker(cfg_dict: dict, root: str, tasks, results) -> None:
             f"{type(exc).__name__}: {exc}"
         results.put(("error", msg))
     results.put(("exit", None))
+
+
+def _pin_to_core(slot: int, n_workers: int) -> None:
+    """Pin worker ``slot`` to its own core when there are enough cores (a worker is single-threaded:
+    renderer, encoders and writers run in its main thread), so workers do not migrate and share."""
+    if not hasattr(os, "sched_setaffinity"):
+        return
+    cpus = sorted(os.sched_getaffinity(0))
+    if 1 < n_workers <= len(cpus):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, {cpus[slot]})
 
 
 def _disk_full(exc: BaseException | None) -> bool:
@@ -251,13 +274,9 @@ def _warm_imports(cfg: CollectConfig) -> None:
     if "lerobot" in cfg.format:
         import lerobot.datasets.lerobot_dataset  # noqa: F401
     if "mcap" in cfg.format:
-        from mmds.datasets.mcap_writer import typestore
+        from mmds.datasets.mcap_writer import warm_up
 
-        ts = typestore()
-        for name in ("sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/JointState",
-                     "tf2_msgs/msg/TFMessage", "std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray",
-                     "std_msgs/msg/Float32", "dvs_msgs/msg/EventArray"):
-            ts.get_msgdef(name)
+        warm_up()
 
 
 def _run_parallel(cfg: CollectConfig, root: Path, todo: list[int], progress, on_episode) -> None:
@@ -268,22 +287,14 @@ def _run_parallel(cfg: CollectConfig, root: Path, todo: list[int], progress, on_
 
     fork_ok = sys.platform.startswith("linux") and not renderer.gl_context_opened
     ctx = mp.get_context("fork" if fork_ok else "spawn")
-    _warm_imports(cfg)
     tasks, results = ctx.Queue(), ctx.Queue()
     for i in todo:
         tasks.put(i)
     n_workers = min(cfg.workers, len(todo))
-    env = os.environ.copy()
-    if "LP_NUM_THREADS" not in os.environ:  # one software-rendering thread per worker's share of cores
-        os.environ["LP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // n_workers))
-    try:
-        procs = [ctx.Process(target=_worker, args=(cfg.to_dict(), str(root), tasks, results), daemon=True)
-                 for _ in range(n_workers)]
-        for p in procs:
-            p.start()
-    finally:
-        os.environ.clear()
-        os.environ.update(env)
+    procs = [ctx.Process(target=_worker, args=(cfg.to_dict(), str(root), tasks, results, k, n_workers), daemon=True)
+             for k in range(n_workers)]
+    for p in procs:
+        p.start()
     alive, error = n_workers, None
     try:
         while alive:
@@ -343,9 +354,21 @@ def _dataset_meta(cfg: CollectConfig, env) -> dict:
             "features": sorted(dataset_features(cfg, env))}
 
 
+def _software_render_threads() -> None:
+    """Rasterise in the rendering thread: for images this small, llvmpipe's helper threads cost more
+    than they give (measured +15% frames/s with 1 worker, and workers stop competing for cores).
+    Only before this process opens its first GL context; a user's ``LP_NUM_THREADS`` wins."""
+    from mmds.envs import renderer
+
+    if not renderer.gl_context_opened:
+        os.environ.setdefault("LP_NUM_THREADS", "0")
+
+
 def collect(cfg: CollectConfig, progress=None) -> dict:
     """Record ``cfg.episodes`` episodes into ``cfg.out`` (resuming if asked); returns the summary."""
     cfg.validate()
+    _software_render_threads()
+    _warm_imports(cfg)
     root = Path(cfg.out)
     t0 = time.perf_counter()
     probe = _make_env(cfg)  # validates every env option before anything touches the disk
@@ -354,7 +377,9 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
     make_policy(cfg.policy, probe.action_space, cfg.noise)
     todo = _prepare(cfg, root)
     meta = _dataset_meta(cfg, probe)
-    probe.close()
+    single = cfg.workers == 1 or len(todo) == 1
+    if not single:
+        probe.close()
     try:
         layout.staging_dir(root).mkdir(parents=True, exist_ok=True)
         layout.write_json_atomic(layout.state_dir(root) / "collect.json",
@@ -365,8 +390,8 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
             nonlocal frames
             frames += record["frames"]
 
-        if todo and (cfg.workers == 1 or len(todo) == 1):
-            rec = EpisodeRecorder(cfg, root)
+        if todo and single:
+            rec = EpisodeRecorder(cfg, root, env=probe)
             for i in todo:
                 on_episode(rec.record(i, progress))
         elif todo:
@@ -378,6 +403,8 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
         if isinstance(exc, OSError) or _disk_full(exc):
             raise MmdsError(_os_error_message(exc, root)) from None
         raise
+    finally:
+        probe.close()
     episodes = layout.committed_episodes(root)
     return {"out": str(root.resolve()), "episodes": len(episodes), "new_episodes": len(todo),
             "frames": sum(e["frames"] for e in episodes), "new_frames": frames,

@@ -67,9 +67,11 @@ def encoders(codec: str, depth_max: float, crf: int | None = None):
     if codec in ("h264", "hevc"):
         extra["preset"] = "veryfast"  # x264/x265's default "medium" costs ~3x the CPU at these sizes
     rgb = RGBEncoderConfig(vcodec=codec, video_backend="pyav", **extra)
-    # lossless output does not depend on the preset: ultrafast only trades file size for speed
+    # lossless output does not depend on the preset: ultrafast only trades file size for speed;
+    # no x265 thread pool: a collection worker is one core
+    x265 = "lossless=1:log-level=error:pools=none:frame-threads=1"
     depth = DepthEncoderConfig(depth_min=0.0, depth_max=float(depth_max), use_log=False, video_backend="pyav",
-                               preset="ultrafast", extra_options={"x265-params": "lossless=1:log-level=error"})
+                               preset="ultrafast", extra_options={"x265-params": x265})
     return rgb, depth
 
 

@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import json
 import os
+import struct
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +57,31 @@ def typestore():
         ts.register(types)
         _TYPESTORE = ts
     return _TYPESTORE
+
+
+#: Every message type the writer serialises, nested ones included.
+MESSAGE_TYPES = ("builtin_interfaces/msg/Time", "std_msgs/msg/Header", "sensor_msgs/msg/Image",
+                 "sensor_msgs/msg/RegionOfInterest", "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/JointState",
+                 "geometry_msgs/msg/Vector3", "geometry_msgs/msg/Quaternion", "geometry_msgs/msg/Transform",
+                 "geometry_msgs/msg/TransformStamped", "tf2_msgs/msg/TFMessage", "std_msgs/msg/MultiArrayDimension",
+                 "std_msgs/msg/MultiArrayLayout", "std_msgs/msg/Float32MultiArray", "std_msgs/msg/Float64MultiArray",
+                 "std_msgs/msg/Float32", "dvs_msgs/msg/Event", "dvs_msgs/msg/EventArray")
+_SCHEMAS: dict[str, bytes] = {}
+
+
+def warm_up() -> None:
+    """Generate rosbags' serialisers and the MCAP schema texts once per process (~0.1 s, which
+    would otherwise fall on the first episode; collection calls this before forking workers)."""
+    ts = typestore()
+    for name in MESSAGE_TYPES:
+        ts.get_msgdef(name)
+        _schema(name)
+
+
+def _schema(typename: str) -> bytes:
+    if typename not in _SCHEMAS:
+        _SCHEMAS[typename] = typestore().generate_msgdef(typename, ros_version=2)[0].encode()
+    return _SCHEMAS[typename]
 
 
 def pack_dvs_events(events: np.ndarray, start: int) -> bytes:
@@ -92,6 +119,11 @@ def _stamp(t_ns: int):
     return ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
 
 
+def _stamp_bytes(t_ns: int) -> bytes:
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return struct.pack("<iI", sec, nsec)
+
+
 def _header(t_ns: int, frame_id: str):
     return typestore().types["std_msgs/msg/Header"](stamp=_stamp(t_ns), frame_id=frame_id)
 
@@ -121,6 +153,7 @@ class EpisodeMcapWriter:
         self.joint_names, self.joint_qpos, self.joint_qvel = joint_names, joint_qpos, joint_qvel
         self.metadata = metadata
         self._schemas: dict[str, int] = {}
+        self._templates: dict[str, tuple[bytes, int] | None] = {}  # topic -> (first message, payload bytes)
         self._channels: dict[str, tuple[int, str]] = {}
         self.frames = 0
 
@@ -128,15 +161,42 @@ class EpisodeMcapWriter:
     def _channel(self, topic: str, typename: str) -> int:
         if topic not in self._channels:
             if typename not in self._schemas:
-                msgdef, _ = typestore().generate_msgdef(typename, ros_version=2)
-                self._schemas[typename] = self._w.register_schema(name=typename,
-                                                                  encoding="ros2msg", data=msgdef.encode())
+                self._schemas[typename] = self._w.register_schema(name=typename, encoding="ros2msg",
+                                                                  data=_schema(typename))
             cid = self._w.register_channel(topic=topic, message_encoding="cdr", schema_id=self._schemas[typename])
             self._channels[topic] = (cid, typename)
         return self._channels[topic][0]
 
     def _write(self, topic: str, typename: str, msg, t_ns: int) -> None:
         data = typestore().serialize_cdr(msg, typename)
+        self._write_raw(topic, typename, data, t_ns)
+
+    def _write_templated(self, topic: str, typename: str, make_msg, t_ns: int, payload: np.ndarray | None,
+                         stamped: bool) -> None:
+        """Serialise like :meth:`_write`, but through a per-topic template after the first message.
+
+        Messages whose only changing fields are the header stamp (bytes 4..12 of the CDR buffer:
+        encapsulation header, then ``stamp.sec``, ``stamp.nanosec``) and a fixed-size trailing array
+        (image data, MultiArray data) are patched into a copy of the first serialised message:
+        ~20x cheaper than building message objects. The first message checks that the template
+        applies; any size change falls back to rosbags' serialiser.
+        """
+        raw = b"" if payload is None else np.ascontiguousarray(payload).view(np.uint8).reshape(-1).tobytes()
+        if topic in self._templates:
+            tpl = self._templates[topic]
+            if tpl is not None and len(raw) == tpl[1]:
+                buf = bytearray(tpl[0])
+                if stamped:
+                    buf[4:12] = _stamp_bytes(t_ns)
+                if raw:
+                    buf[len(buf) - len(raw):] = raw
+                self._write_raw(topic, typename, bytes(buf), t_ns)
+                return
+            self._write_raw(topic, typename, typestore().serialize_cdr(make_msg(), typename), t_ns)
+            return
+        data = bytes(typestore().serialize_cdr(make_msg(), typename))
+        ok = data.endswith(raw) and (not stamped or data[4:12] == _stamp_bytes(t_ns))
+        self._templates[topic] = (data, len(raw)) if ok else None
         self._write_raw(topic, typename, data, t_ns)
 
     def _write_raw(self, topic: str, typename: str, data: bytes, t_ns: int) -> None:
@@ -184,19 +244,16 @@ class EpisodeMcapWriter:
         transforms = []
         for cam in self.cameras:
             frame_id = f"{cam.name}_color_optical_frame"
-            if f"images.{cam.name}" in obs:
-                self._write(f"/{cam.name}/color/image_raw", "sensor_msgs/msg/Image",
-                            self._image(obs[f"images.{cam.name}"], "rgb8", t_ns, frame_id), t_ns)
-            if f"images.{cam.name}_depth" in obs:
-                self._write(f"/{cam.name}/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image",
-                            self._image(obs[f"images.{cam.name}_depth"].astype(np.float32), "32FC1", t_ns, frame_id),
-                            t_ns)
-            if f"segmentation.{cam.name}" in obs:
-                self._write(f"/{cam.name}/segmentation/image_raw", "sensor_msgs/msg/Image",
-                            self._image(obs[f"segmentation.{cam.name}"].astype(np.int16), "16SC1", t_ns, frame_id),
-                            t_ns)
-            self._write(f"/{cam.name}/color/camera_info", "sensor_msgs/msg/CameraInfo",
-                        self._camera_info(cam, t_ns, frame_id), t_ns)
+            for key, topic, encoding, dtype in (
+                    (f"images.{cam.name}", f"/{cam.name}/color/image_raw", "rgb8", np.uint8),
+                    (f"images.{cam.name}_depth", f"/{cam.name}/aligned_depth_to_color/image_raw", "32FC1", np.float32),
+                    (f"segmentation.{cam.name}", f"/{cam.name}/segmentation/image_raw", "16SC1", np.int16)):
+                if key in obs:
+                    img = np.ascontiguousarray(obs[key], dtype=dtype)
+                    self._write_templated(topic, "sensor_msgs/msg/Image",
+                                          partial(self._image, img, encoding, t_ns, frame_id), t_ns, img, stamped=True)
+            self._write_templated(f"/{cam.name}/color/camera_info", "sensor_msgs/msg/CameraInfo",
+                                  partial(self._camera_info, cam, t_ns, frame_id), t_ns, None, stamped=True)
             if cam.name in raw_events:
                 self._write_raw(f"/{cam.name}/events", "dvs_msgs/msg/EventArray",
                                 self._events(cam, raw_events[cam.name], t_ns, frame_id), t_ns)
@@ -217,14 +274,17 @@ class EpisodeMcapWriter:
                                                  velocity=phys[self.joint_qvel].astype(np.float64),
                                                  effort=np.zeros(0))
             self._write("/joint_states", "sensor_msgs/msg/JointState", js, t_ns)
-        if "state" in obs:
-            self._write("/mmds/state", "std_msgs/msg/Float32MultiArray",
-                        self._float_array("std_msgs/msg/Float32MultiArray", obs["state"], "state"), t_ns)
-        self._write("/mmds/physics", "std_msgs/msg/Float64MultiArray",
-                    self._float_array("std_msgs/msg/Float64MultiArray", phys, "physics"), t_ns)
-        self._write("/mmds/action", "std_msgs/msg/Float32MultiArray",
-                    self._float_array("std_msgs/msg/Float32MultiArray", action, "action"), t_ns)
-        self._write("/mmds/reward", "std_msgs/msg/Float32", T["std_msgs/msg/Float32"](data=float(reward)), t_ns)
+        arrays = [("/mmds/state", "std_msgs/msg/Float32MultiArray", obs.get("state"), "state"),
+                  ("/mmds/physics", "std_msgs/msg/Float64MultiArray", phys, "physics"),
+                  ("/mmds/action", "std_msgs/msg/Float32MultiArray", action, "action")]
+        for topic, typename, values, label in arrays:
+            if values is not None:
+                values = np.asarray(values, np.float64 if "Float64" in typename else np.float32).ravel()
+                self._write_templated(topic, typename, partial(self._float_array, typename, values, label),
+                                      t_ns, values, stamped=False)
+        self._write_templated("/mmds/reward", "std_msgs/msg/Float32",
+                              lambda: T["std_msgs/msg/Float32"](data=float(reward)), t_ns,
+                              np.array([reward], np.float32), stamped=False)
         self.frames += 1
 
     def close(self) -> int:
