@@ -247,6 +247,96 @@ def envs() -> None:
     out.print("profiles:      " + ", ".join(PROFILES))
 
 
+def _options(pairs: list[str]) -> dict:
+    """``key=value`` method options; values parsed as JSON where they can be (numbers, booleans, lists)."""
+    import json
+
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise MmdsError(f"--option {pair!r}: expected key=value (e.g. --option queue_size=4096)")
+        key, value = pair.split("=", 1)
+        try:
+            out[key.strip().replace("-", "_")] = json.loads(value)
+        except ValueError:
+            out[key.strip().replace("-", "_")] = value
+    return out
+
+
+@app.command()
+def pretrain(
+    method: Annotated[str, typer.Argument(help="Method: a2c, or random (an untrained encoder, the baseline).")],
+    data: Annotated[str, typer.Option(help="A LeRobot v3 dataset folder (from `mmds collect`).")] = "",
+    encoder: Annotated[str, typer.Option(help="Encoder architecture: sagan (A2C Table 2, 512-d) or conv4 "
+                                         "(DrQ, 50-d per stream).")] = "sagan",
+    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 1000,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Batch size (0: the method's default, a2c 256).")]
+    = 0,
+    lr: Annotated[float, typer.Option(help="Learning rate (0: the method's default, a2c 0.01).")] = 0.0,
+    frame_stack: Annotated[int, typer.Option("--frame-stack", help="Frames stacked per observation.")] = 3,
+    streams: Annotated[str, typer.Option(help="Comma-separated image features (default: all of the dataset's).")]
+    = "",
+    out_dir: Annotated[str, typer.Option("--out", help="Output folder (new, or with --resume).")] = "runs/pretrain",
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from DIR/checkpoint.pt, exactly.")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation, sampling and augmentation.")] = 0,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
+    no_attention: Annotated[bool, typer.Option("--no-attention", help="A2C without its attention layers "
+                                               "(the paper's ablation).")] = False,
+    checkpoint_every: Annotated[int, typer.Option("--checkpoint-every", help="Steps between checkpoints.")] = 100,
+    option: Annotated[list[str], typer.Option("--option", help="Method option key=value (repeatable), e.g. "
+                                              "queue_size=4096, momentum=0.999, temperature=0.07.")] = [],  # noqa: B006
+) -> None:
+    """Pretrain a visual encoder offline on a recorded dataset; exports DIR/encoder."""
+    from mmds.pretrain import PretrainConfig
+    from mmds.pretrain import pretrain as run_pretrain
+
+    cfg = PretrainConfig(method=method, data=data, encoder=encoder, steps=steps, batch_size=batch_size or None,
+                         lr=lr or None, frame_stack=frame_stack, streams=_csv(streams) or None, out=out_dir,
+                         resume=resume, seed=seed, device=device, no_attention=no_attention,
+                         checkpoint_every=checkpoint_every, options=_options(option))
+    with LazyBar(steps, "steps", f"pretraining {method}", console, rate=True) as advance:
+        summary = run_pretrain(cfg, progress=advance)
+    final = summary.get("final") or {}
+    shown = ", ".join(f"{k} {v:.4g}" for k, v in final.items() if k not in ("step", "time"))
+    out.print(f"[bold green]pretrained[/] {method}/{encoder}: {summary['steps']} steps in {summary['seconds']:.1f} s"
+              + (f" ({shown})" if shown else "") + f", data wait {100 * summary['data_wait_fraction']:.1f}%")
+    out.print(f"encoder: {summary['encoder_path']}")
+
+
+@app.command()
+def probe(
+    encoder: Annotated[str, typer.Argument(help="An exported encoder folder (e.g. runs/a2c/encoder).")],
+    data: Annotated[str, typer.Option(help="Dataset to probe on (its last episodes are held out).")] = "",
+    holdout: Annotated[float, typer.Option(help="Fraction of episodes held out.")] = 0.3,
+    device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
+    out_file: Annotated[str, typer.Option("--out", help="Also write the report as JSON here.")] = "",
+) -> None:
+    """Linear probe from frozen features to the physics state: R^2 per state dimension on held-out episodes."""
+    from mmds.pretrain.probe import probe as run_probe
+
+    if not data:
+        raise MmdsError("--data is required: the dataset to probe on")
+    r = run_probe(encoder, data, holdout=holdout, device=device, out=out_file or None)
+    table = Table(title=f"linear probe of {r['method']} ({r['train_episodes']} train / {r['test_episodes']} "
+                  "held-out episodes)")
+    table.add_column("physics dim")
+    table.add_column("R^2", justify="right")
+    for k, v in r["r2"].items():
+        table.add_row(k, f"{v:.3f}")
+    table.add_row("[bold]mean[/]", f"[bold]{r['r2_mean']:.3f}[/]")
+    out.print(table)
+
+
+@app.command()
+def cache(root: Annotated[str, typer.Argument(help="Dataset folder.")]) -> None:
+    """Build (or check) the decoded training cache of a dataset (DIR/.mmds/cache)."""
+    from mmds.datasets.cache import load_cache
+
+    c = load_cache(root)
+    size = sum(f.stat().st_size for f in c.path.iterdir())
+    out.print(f"cache {c.path}: {c.n_frames} frames, {len(c.image_keys)} image streams, {size / 2**20:.1f} MiB")
+
+
 def main() -> None:
     """Console-script entry point: user errors become one line and exit status 2."""
     try:

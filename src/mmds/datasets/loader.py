@@ -1,0 +1,242 @@
+"""Training batches from a decoded cache: observations, frame stacks and transitions.
+
+One batch is a dict of torch tensors:
+
+* ``obs`` / ``next_obs``: ``{feature: (B, S*C, H, W) float32}`` for every image stream, the ``S``
+  stacked frames oldest first (frames before an episode's start repeat its first frame, as in
+  DrQ); RGB scaled to [0, 1]; depth in metres clipped to ``depth_clip`` (default the dataset's
+  ``depth_max``) and scaled to [0, 1], invalid pixels 0 (Depth Matters §3.5);
+* ``action (B, A)``, ``reward (B,)``, ``done (B,)``, ``state (B, D)`` / ``physics (B, P)`` when
+  the dataset has them, ``index (B,)`` the global frame index, ``episode (B,)``.
+
+``kind="transition"`` samples only frames whose successor is in the same episode and adds
+``next_obs`` (o_t, a_t, r_t, o_t+1, done). Augmentations are drawn once per sample and applied to
+every aligned image stream alike (random shift by up to ``pad`` pixels, DrQ; horizontal / vertical
+flips); colour jitter changes RGB only; ``modality_dropout`` zeroes one whole image stream of a
+sample with that probability (DDM's modality masking; never all of them). A background thread
+prepares ``prefetch`` batches ahead so a training step does not wait on data;
+``wait_fraction`` says how often it did. Each batch carries ``rng_state``, the sampler's state after
+drawing it: restoring that state (``loader.rng.bit_generator.state = ...``) before iterating again
+continues with exactly the batches that would have followed (exact resume).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mmds.datasets.cache import DecodedCache
+from mmds.errors import MmdsError
+
+KINDS = ("obs", "transition")
+
+
+@dataclass
+class LoaderConfig:
+    streams: tuple[str, ...] | None = None  # image feature keys (default: all of them)
+    batch_size: int = 256
+    frame_stack: int = 3
+    kind: str = "transition"
+    pad: int = 4  # random shift in pixels (0: off)
+    hflip: float = 0.0  # probability of a horizontal flip
+    vflip: float = 0.0
+    color_jitter: float = 0.0  # brightness / contrast strength (RGB only)
+    modality_dropout: float = 0.0
+    depth_clip: float | None = None  # metres
+    seed: int = 0
+    prefetch: int = 2
+    device: str = "cpu"
+
+
+class BatchLoader:
+    """Samples batches from a :class:`DecodedCache` (iterate, or call :meth:`sample`)."""
+
+    def __init__(self, cache: DecodedCache, cfg: LoaderConfig, episodes: list[int] | None = None):
+        if cfg.kind not in KINDS:
+            raise MmdsError(f"unknown batch kind {cfg.kind!r}: choose obs or transition")
+        if cfg.frame_stack < 1 or cfg.batch_size < 1:
+            raise MmdsError("--frame-stack and --batch-size must be at least 1")
+        self.cache, self.cfg = cache, cfg
+        keys = list(cfg.streams) if cfg.streams else cache.image_keys
+        missing = [k for k in keys if k not in cache.image_keys]
+        if missing:
+            raise MmdsError(f"the dataset has no image stream {missing[0]!r}: it has {', '.join(cache.image_keys)}")
+        self.streams = keys
+        bounds = cache.episode_bounds if episodes is None else cache.episode_bounds[episodes]
+        starts = np.zeros(cache.n_frames, np.int64)
+        valid = []
+        for lo, hi in bounds:
+            starts[lo:hi] = lo
+            valid.append(np.arange(lo, hi - 1 if cfg.kind == "transition" else hi))
+        self.valid = np.concatenate(valid) if valid else np.zeros(0, np.int64)
+        if len(self.valid) == 0:
+            raise MmdsError("no frames to sample (episodes too short for transitions?)")
+        self.episode_start = starts
+        self.rng = np.random.default_rng(cfg.seed)
+        self.depth = {k: self._depth_scale(k) for k in keys if cache.depth_params(k) is not None}
+        self.lowdim = [k for k in ("action", "next.reward", "next.done", "observation.state", "observation.physics",
+                                   "episode_index") if k in cache.arrays]
+        self._queue: queue.Queue | None = None
+        self.waits = self.batches = 0
+        self.wait_seconds = 0.0
+
+    # ---- shapes ---------------------------------------------------------------------------
+    def channels(self, key: str) -> int:
+        return self.cache.meta["images"][key]["shape"][0] * self.cfg.frame_stack
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return tuple(self.cache.meta["images"][self.streams[0]]["shape"][1:])
+
+    def _depth_scale(self, key: str) -> dict:
+        p = dict(self.cache.depth_params(key))
+        p["clip"] = float(self.cfg.depth_clip or p["depth_max"])
+        return p
+
+    # ---- sampling -------------------------------------------------------------------------
+    def sample(self) -> dict:
+        """One batch, prepared in the calling thread."""
+        cfg = self.cfg
+        idx = np.sort(self.rng.choice(self.valid, size=cfg.batch_size, replace=len(self.valid) < cfg.batch_size))
+        aug = self._draw_augmentation(cfg.batch_size)
+        # every random draw of this batch is done: this state is the data position after it
+        batch = {"rng_state": self.rng.bit_generator.state, "index": torch.from_numpy(idx)}
+        nxt = cfg.kind == "transition"
+        batch["obs"], batch_next = self._images(idx, aug, with_next=nxt)
+        if nxt:
+            batch["next_obs"] = batch_next
+        a = self.cache.arrays
+        names = {"action": "action", "next.reward": "reward", "next.done": "done", "observation.state": "state",
+                 "observation.physics": "physics", "episode_index": "episode"}
+        for k in self.lowdim:
+            v = np.asarray(a[k][idx])
+            if k in ("action", "observation.state", "observation.physics"):
+                v = v.reshape(len(idx), -1)  # (B, D), also for 1-d actions stored as scalars
+            batch[names[k]] = torch.from_numpy(v.astype(np.float32) if v.dtype != np.int64 else v)
+        return batch
+
+    def _images(self, idx: np.ndarray, aug: dict, with_next: bool = False):
+        """({key: (B, S*C, H, W)} at t, and at t+1 if ``with_next``). The S + 1 frames t-S+1..t+1 are
+        gathered once; o_t and o_t+1 are two windows of them with the same augmentation."""
+        S = self.cfg.frame_stack
+        W_ = S + 1 if with_next else S
+        offsets = np.arange(-(S - 1), W_ - S + 1)
+        frames = np.maximum(idx[:, None] + offsets[None], self.episode_start[idx][:, None])  # (B, W_)
+        out, out_next = {}, {}
+        drop = aug["drop"]
+        B = len(idx)
+        for j, key in enumerate(self.streams):
+            raw = np.asarray(self.cache.arrays[key][frames.ravel()])  # (B*W_, C, H, W), stored dtype
+            C = raw.shape[1]
+            raw = self._geometric(raw.reshape(B, W_ * C, *raw.shape[2:]), aug)  # before scaling: cheaper
+            x = self._normalise(key, torch.from_numpy(raw))
+            if key not in self.depth and self.cfg.color_jitter > 0:
+                x = self._jitter(x, aug, W_)
+            if drop is not None:
+                x = x * (drop != j).float()[:, None, None, None]
+            out[key] = x[:, :S * C].to(self.cfg.device, non_blocking=True)
+            if with_next:
+                out_next[key] = x[:, C:].to(self.cfg.device, non_blocking=True)
+        return out, out_next
+
+    def _normalise(self, key: str, raw: torch.Tensor) -> torch.Tensor:
+        if key not in self.depth:
+            return raw.float().div_(255.0)
+        from lerobot.datasets.depth_utils import dequantize_depth
+
+        p = self.depth[key]
+        metres = dequantize_depth(raw.reshape(-1, 1, *raw.shape[-2:]), depth_min=p["depth_min"],
+                                  depth_max=p["depth_max"], shift=p["shift"], use_log=bool(p["use_log"]),
+                                  output_unit="m", output_tensor=True).reshape(raw.shape)
+        metres = torch.nan_to_num(metres.float(), nan=0.0, posinf=0.0, neginf=0.0)
+        return metres.clamp_(0.0, p["clip"]).div_(p["clip"])
+
+    def _draw_augmentation(self, n: int) -> dict:
+        cfg, rng = self.cfg, self.rng
+        pad = cfg.pad
+        aug = {"dx": rng.integers(0, 2 * pad + 1, n) if pad else None,
+               "dy": rng.integers(0, 2 * pad + 1, n) if pad else None,
+               "hflip": rng.random(n) < cfg.hflip, "vflip": rng.random(n) < cfg.vflip,
+               "brightness": 1 + rng.uniform(-cfg.color_jitter, cfg.color_jitter, n),
+               "contrast": 1 + rng.uniform(-cfg.color_jitter, cfg.color_jitter, n), "drop": None}
+        if cfg.modality_dropout > 0 and len(self.streams) > 1:
+            which = rng.integers(0, len(self.streams), n)
+            aug["drop"] = torch.from_numpy(np.where(rng.random(n) < cfg.modality_dropout, which, -1))
+        return aug
+
+    def _geometric(self, x: np.ndarray, aug: dict) -> np.ndarray:
+        """Random shift (DrQ: edge-pad by ``pad``, crop back at a per-sample offset) and flips, on
+        (B, C, H, W) arrays in their stored dtype; the same draw for every stream of a sample."""
+        pad = self.cfg.pad
+        B, C, H, W = x.shape
+        if pad:
+            padded = _edge_pad(x, pad)
+            out = np.empty_like(x)
+            for i, (dy, dx) in enumerate(zip(aug["dy"], aug["dx"], strict=True)):
+                out[i] = padded[i, :, dy:dy + H, dx:dx + W]
+            x = out
+        if aug["hflip"].any():
+            x[aug["hflip"]] = x[aug["hflip"]][..., ::-1]
+        if aug["vflip"].any():
+            x[aug["vflip"]] = x[aug["vflip"]][..., ::-1, :]
+        return np.ascontiguousarray(x)
+
+    def _jitter(self, x: torch.Tensor, aug: dict, stack: int) -> torch.Tensor:
+        B = x.shape[0]
+        bright = torch.from_numpy(aug["brightness"]).float().view(B, 1, 1, 1)
+        contrast = torch.from_numpy(aug["contrast"]).float().view(B, 1, 1, 1)
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+        return ((x - mean) * contrast + mean).mul(bright).clamp_(0.0, 1.0)
+
+    # ---- background prefetch ----------------------------------------------------------------
+    def __iter__(self):
+        if self._queue is None:
+            self._queue = queue.Queue(maxsize=max(1, self.cfg.prefetch))
+            threading.Thread(target=self._produce, daemon=True).start()
+        return self
+
+    def __next__(self) -> dict:
+        q = self._queue
+        if q is None:
+            iter(self)
+            q = self._queue
+        self.batches += 1
+        first = self.batches == 1  # the first batch is warm-up (imports, page faults), not a wait
+        if q.empty() and not first:
+            self.waits += 1
+        t0 = time.perf_counter()
+        item = q.get()
+        if not first:
+            self.wait_seconds += time.perf_counter() - t0
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def _produce(self) -> None:
+        try:
+            while True:
+                self._queue.put(self.sample())
+        except BaseException as exc:  # handed to the consumer
+            self._queue.put(exc)
+
+    @property
+    def wait_fraction(self) -> float:
+        """Fraction of batches after the first that the consumer had to wait for."""
+        return self.waits / max(1, self.batches - 1)
+
+
+def _edge_pad(x: np.ndarray, p: int) -> np.ndarray:
+    """``np.pad(x, p, mode="edge")`` over the last two axes, ~5x faster for small images."""
+    B, C, H, W = x.shape
+    out = np.empty((B, C, H + 2 * p, W + 2 * p), x.dtype)
+    out[:, :, p:p + H, p:p + W] = x
+    out[:, :, :p, p:p + W] = x[:, :, :1]
+    out[:, :, p + H:, p:p + W] = x[:, :, -1:]
+    out[:, :, :, :p] = out[:, :, :, p:p + 1]
+    out[:, :, :, p + W:] = out[:, :, :, p + W - 1:p + W]
+    return out

@@ -1,0 +1,158 @@
+"""A2C: attention-augmented contrastive learning (MoCo-style), on the dataset's image streams.
+
+Two augmented views of each sampled observation go through the query encoder theta_q and the
+momentum key encoder theta_k; keys of past batches fill a queue of negatives.
+
+    L = -log exp(q . k+ / t) / sum_{i=0..K} exp(q . k_i / t)          (Eq. 1; q, k L2-normalised
+                                                                      and a temperature t as in MoCo [17])
+    theta_k <- gamma theta_k + (1 - gamma) theta_q                    (momentum update, Sec. 3.1.1)
+
+Only theta_q receives gradients. Augmentations (Table 1): horizontal and vertical flips (p = 0.5),
+random resized crop (scale 0.2–1), random grayscale (p = 0.2), colour jitter (0.4, 0.4, 0.4, 0.1)
+on RGB only, and the ImageNet normalisation of RGB. Geometric ones are drawn once per view and
+applied to every aligned stream (RGB, depth, events) alike. Defaults from Sec. 4: batch 256,
+Adam with learning rate 0.01, each batch used for ten updates. ``attention=False`` is the paper's
+"attention-removed A2C".
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class A2CConfig:
+    lr: float = 0.01
+    batch_size: int = 256
+    updates_per_batch: int = 10
+    queue_size: int = 4096  # K - 1 negatives (MoCo uses 65536 on ImageNet; our datasets are small)
+    momentum: float = 0.999  # gamma
+    temperature: float = 0.07
+    projection_dim: int = 128
+    attention: bool = True
+    crop_scale: tuple[float, float] = (0.2, 1.0)
+
+
+class A2C(nn.Module):
+    batch_kind = "obs"
+
+    def __init__(self, encoder: nn.Module, streams: dict[str, int], rgb_streams: list[str], cfg: A2CConfig,
+                 seed: int = 0):
+        super().__init__()
+        self.cfg, self.streams, self.rgb_streams = cfg, dict(streams), list(rgb_streams)
+        self.encoder_q = encoder
+        self.head_q = nn.Linear(encoder.feature_dim, cfg.projection_dim)
+        self.encoder_k = copy.deepcopy(encoder).requires_grad_(False)
+        self.head_k = copy.deepcopy(self.head_q).requires_grad_(False)
+        gen = torch.Generator().manual_seed(seed)
+        queue = F.normalize(torch.randn(cfg.queue_size, cfg.projection_dim, generator=gen), dim=1)
+        self.register_buffer("queue", queue)
+        self.register_buffer("queue_ptr", torch.zeros(1, dtype=torch.long))
+
+    def trainable(self):
+        return list(self.encoder_q.parameters()) + list(self.head_q.parameters())
+
+    # ---- augmentations (Table 1), the same geometry for every stream of a view --------------
+    def augment(self, obs: dict[str, torch.Tensor], gen: torch.Generator) -> dict[str, torch.Tensor]:
+        any_x = next(iter(obs.values()))
+        B, _, H, W = any_x.shape
+        dev = any_x.device
+        scale = torch.empty(B).uniform_(*self.cfg.crop_scale, generator=gen)
+        log_r = torch.empty(B).uniform_(torch.log(torch.tensor(3 / 4)).item(), torch.log(torch.tensor(4 / 3)).item(),
+                                        generator=gen)
+        ratio = torch.exp(log_r)
+        sw = torch.sqrt(scale * ratio).clamp(max=1.0)  # crop width / image width
+        sh = torch.sqrt(scale / ratio).clamp(max=1.0)
+        cx = (torch.rand(B, generator=gen) * 2 - 1) * (1 - sw)
+        cy = (torch.rand(B, generator=gen) * 2 - 1) * (1 - sh)
+        flip_x = torch.where(torch.rand(B, generator=gen) < 0.5, -1.0, 1.0)
+        flip_y = torch.where(torch.rand(B, generator=gen) < 0.5, -1.0, 1.0)
+        theta = torch.zeros(B, 2, 3)
+        theta[:, 0, 0], theta[:, 0, 2] = sw * flip_x, cx
+        theta[:, 1, 1], theta[:, 1, 2] = sh * flip_y, cy
+        grid = F.affine_grid(theta.to(dev), (B, 1, H, W), align_corners=False)
+        gray = torch.rand(B, generator=gen) < 0.2
+        jitter = torch.empty(B, 4).uniform_(-1, 1, generator=gen) * torch.tensor([0.4, 0.4, 0.4, 0.1])
+        out = {}
+        for k, x in obs.items():
+            y = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+            if k in self.rgb_streams:
+                y = self._colour(y, gray.to(dev), jitter.to(dev))
+            out[k] = y
+        return out
+
+    @staticmethod
+    def _colour(x: torch.Tensor, gray: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
+        """Colour jitter (brightness, contrast, saturation, hue shift) + grayscale + ImageNet
+        normalisation, on stacked RGB frames (B, 3S, H, W)."""
+        B, C, H, W = x.shape
+        f = x.view(B, C // 3, 3, H, W)
+        b, c, s, h = (jitter[:, i].view(B, 1, 1, 1, 1) for i in range(4))
+        f = f * (1 + b)
+        lum = (0.299 * f[:, :, 0] + 0.587 * f[:, :, 1] + 0.114 * f[:, :, 2]).unsqueeze(2)
+        f = (f - lum.mean(dim=(3, 4), keepdim=True)) * (1 + c) + lum.mean(dim=(3, 4), keepdim=True)
+        f = (f - lum) * (1 + s) + lum
+        f = _hue_rotate(f, h * torch.pi * 2)  # hue in fractions of the colour circle
+        f = f.clamp(0, 1)
+        lum = (0.299 * f[:, :, 0] + 0.587 * f[:, :, 1] + 0.114 * f[:, :, 2]).unsqueeze(2)
+        f = torch.where(gray.view(B, 1, 1, 1, 1), lum.expand_as(f), f)
+        mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 1, 3, 1, 1)
+        return ((f - mean) / std).view(B, C, H, W)
+
+    # ---- the loss ---------------------------------------------------------------------------
+    def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:
+        view_q = self.augment(batch["obs"], gen)
+        view_k = self.augment(batch["obs"], gen)
+        q = F.normalize(self.head_q(self.encoder_q(view_q)), dim=1)
+        with torch.no_grad():
+            k = F.normalize(self.head_k(self.encoder_k(view_k)), dim=1)
+        l_pos = (q * k).sum(1, keepdim=True)  # (B, 1): q . k+
+        l_neg = q @ self.queue.clone().T  # (B, K-1)
+        logits = torch.cat([l_pos, l_neg], dim=1) / self.cfg.temperature
+        labels = torch.zeros(len(q), dtype=torch.long, device=q.device)
+        loss = F.cross_entropy(logits, labels)  # Eq. 1
+        self._last_keys = k
+        acc = (logits.argmax(1) == 0).float().mean()
+        return loss, {"loss": loss.item(), "contrastive_acc": acc.item()}
+
+    @torch.no_grad()
+    def after_step(self) -> None:
+        m = self.cfg.momentum  # theta_k <- gamma theta_k + (1 - gamma) theta_q
+        for pk, pq in zip(list(self.encoder_k.parameters()) + list(self.head_k.parameters()),
+                          list(self.encoder_q.parameters()) + list(self.head_q.parameters()), strict=True):
+            pk.mul_(m).add_(pq.detach(), alpha=1 - m)
+
+    @torch.no_grad()
+    def after_batch(self) -> None:
+        """Push the batch's keys into the queue (once per batch, after its updates)."""
+        k = self._last_keys
+        n, K = len(k), len(self.queue)
+        ptr = int(self.queue_ptr)
+        idx = (torch.arange(n, device=k.device) + ptr) % K
+        self.queue[idx] = k
+        self.queue_ptr[0] = (ptr + n) % K
+
+    def export_encoder(self) -> nn.Module:
+        return self.encoder_q
+
+
+def _hue_rotate(f: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rotate hue by ``angle`` radians in YIQ space (a linear, differentiable hue shift)."""
+    y = 0.299 * f[:, :, 0] + 0.587 * f[:, :, 1] + 0.114 * f[:, :, 2]
+    i = 0.596 * f[:, :, 0] - 0.274 * f[:, :, 1] - 0.322 * f[:, :, 2]
+    q = 0.211 * f[:, :, 0] - 0.523 * f[:, :, 1] + 0.312 * f[:, :, 2]
+    cos, sin = torch.cos(angle[:, :, 0]), torch.sin(angle[:, :, 0])
+    i, q = i * cos - q * sin, i * sin + q * cos
+    r = y + 0.956 * i + 0.621 * q
+    g = y - 0.272 * i - 0.647 * q
+    b = y - 1.106 * i + 1.703 * q
+    return torch.stack([r, g, b], dim=2)

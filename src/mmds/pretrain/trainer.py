@@ -1,0 +1,239 @@
+"""The trainer shared by every pretraining method: data, optimiser, checkpoints, logs, export.
+
+``DIR`` (``--out``) receives ``config.json`` (resolved options, versions, command line),
+``metrics.jsonl`` (one line per logged step), ``checkpoint.pt`` (model, optimiser, step, every RNG
+and the loader's position; written to a temporary file and renamed, so the last good one always
+survives kill -9 or a NaN), ``loss.png`` and ``encoder/`` (the exported encoder) at the end, and
+``summary.json``. A method is a module with ``batch_kind``, ``trainable()``,
+``loss(batch, generator) -> (loss, metrics)``, optional ``after_step()`` / ``after_batch()`` and
+``export_encoder()``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mmds.errors import MmdsError, choose
+from mmds.versions import versions
+
+METHODS = ("a2c", "random")
+
+
+@dataclass
+class PretrainConfig:
+    method: str = "a2c"
+    data: str = ""
+    encoder: str = "sagan"
+    steps: int = 1000
+    batch_size: int | None = None  # method default
+    lr: float | None = None  # method default
+    frame_stack: int = 3
+    streams: tuple[str, ...] | None = None
+    out: str = "runs/pretrain"
+    resume: bool = False
+    seed: int = 0
+    device: str = "auto"
+    checkpoint_every: int = 100
+    log_every: int = 10
+    no_attention: bool = False
+    options: dict = field(default_factory=dict)  # method-specific (e.g. queue_size, momentum)
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise MmdsError(f"--device {name}: no CUDA device here (use cpu or auto)")
+    return torch.device(name)
+
+
+def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], image_size, device):
+    from mmds import encoders
+
+    kwargs = {"attention": False} if cfg.no_attention and cfg.encoder == "sagan" else {}
+    torch.manual_seed(cfg.seed)
+    enc = encoders.build(cfg.encoder, streams, image_size, **kwargs)
+    if cfg.method == "a2c":
+        from mmds.pretrain.a2c import A2C, A2CConfig
+
+        known = {f.name for f in dataclasses.fields(A2CConfig)}
+        bad = sorted(set(cfg.options) - known)
+        if bad:
+            raise MmdsError(f"unknown a2c option {bad[0]!r}: choose from {', '.join(sorted(known))}")
+        mcfg = A2CConfig(**cfg.options)
+        if cfg.lr is not None:
+            mcfg.lr = cfg.lr
+        if cfg.batch_size is not None:
+            mcfg.batch_size = cfg.batch_size
+        mcfg.attention = not cfg.no_attention
+        return A2C(enc, streams, rgb, mcfg, seed=cfg.seed).to(device), mcfg
+    if cfg.method == "random":
+        from mmds.pretrain.random_encoder import RandomEncoder
+
+        return RandomEncoder(enc).to(device), None
+    raise choose("method", cfg.method, METHODS)
+
+
+def pretrain(cfg: PretrainConfig, progress=None) -> dict:
+    """Train ``cfg.method`` on the dataset ``cfg.data``; returns the summary (also in summary.json)."""
+    from mmds.datasets.cache import load_cache
+    from mmds.datasets.layout import write_json_atomic
+    from mmds.datasets.loader import BatchLoader, LoaderConfig
+
+    if cfg.method not in METHODS:
+        raise choose("method", cfg.method, METHODS)
+    if cfg.steps < 0:
+        raise MmdsError("--steps must be at least 0")
+    out = Path(cfg.out)
+    ckpt_path = out / "checkpoint.pt"
+    if out.exists() and any(out.iterdir()) and not cfg.resume:
+        raise MmdsError(f"output folder {out} is not empty: add --resume to continue it, or choose a new --out")
+    if cfg.resume and not ckpt_path.is_file() and out.exists() and any(out.iterdir()):
+        raise MmdsError(f"--resume: {out} holds no checkpoint.pt")
+    if not cfg.data or not Path(cfg.data).is_dir():
+        raise MmdsError(f"--data {cfg.data!r}: no such dataset folder")
+    device = _device(cfg.device)
+    cache = load_cache(cfg.data)
+    if not cache.image_keys:
+        raise MmdsError(f"{cfg.data} has no image streams to pretrain on")
+    # the same normalised inputs the exported encoder will see; method augmentations come on top
+    lcfg = LoaderConfig(streams=cfg.streams, frame_stack=cfg.frame_stack, kind="obs", pad=0, seed=cfg.seed,
+                        device=str(device))
+    loader = BatchLoader(cache, lcfg)
+    streams = {k: loader.channels(k) for k in loader.streams}
+    rgb = [k for k in loader.streams if k not in loader.depth]
+    method, mcfg = _build_method(cfg, streams, rgb, loader.image_size, device)
+    batch_size = getattr(mcfg, "batch_size", 256) if mcfg else 256
+    loader.cfg.batch_size = batch_size
+    if hasattr(method, "batch_kind") and method.batch_kind != loader.cfg.kind:
+        loader.cfg.kind = method.batch_kind
+    updates_per_batch = getattr(mcfg, "updates_per_batch", 1) if mcfg else 1
+    params = method.trainable() if hasattr(method, "trainable") else []
+    opt = torch.optim.Adam(params, lr=mcfg.lr) if params else None
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    step = 0
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = {"config": cfg.to_dict(), "method_config": dataclasses.asdict(mcfg) if mcfg else {},
+                "loader": dataclasses.asdict(loader.cfg), "streams": streams, "image_size": list(loader.image_size),
+                "dataset_fingerprint": cache.meta["fingerprint"], "versions": versions(), "command": sys.argv}
+    if cfg.resume and ckpt_path.is_file():
+        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        if ck["config"]["method"] != cfg.method or ck["config"]["encoder"] != cfg.encoder:
+            raise MmdsError(f"--resume: {out} was trained with {ck['config']['method']}/{ck['config']['encoder']}")
+        method.load_state_dict(ck["model"])
+        if opt is not None:
+            opt.load_state_dict(ck["optimizer"])
+        gen.set_state(ck["generator"])
+        torch.set_rng_state(ck["torch_rng"])
+        loader.rng.bit_generator.state = ck["loader_rng"]
+        step = int(ck["step"])
+    write_json_atomic(out / "config.json", resolved)
+    data_position = loader.rng.bit_generator.state  # of the next batch to train on
+
+    def save_checkpoint():
+        nonlocal data_position
+        tmp = ckpt_path.with_name("checkpoint.pt.tmp")
+        torch.save({"model": method.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
+                    "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
+                    "loader_rng": data_position, "config": cfg.to_dict()}, tmp)
+        tmp.replace(ckpt_path)
+
+    t0, compute = time.perf_counter(), 0.0
+    batches = iter(loader) if opt is not None and step < cfg.steps else None  # prefetching thread
+    metrics_file = open(out / "metrics.jsonl", "a")  # noqa: SIM115 - closed below
+    try:
+        while opt is not None and step < cfg.steps:
+            batch = next(batches)
+            data_position = batch.pop("rng_state")
+            for _ in range(updates_per_batch):
+                if step >= cfg.steps:
+                    break
+                tc = time.perf_counter()
+                loss, m = method.loss(batch, gen)
+                if not math.isfinite(loss.item()):
+                    raise MmdsError(f"loss became {loss.item()} at step {step}: training stopped, the last good "
+                                    f"checkpoint is {ckpt_path if ckpt_path.exists() else 'not written yet'}; "
+                                    "lower --lr or check the data")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                if hasattr(method, "after_step"):
+                    method.after_step()
+                compute += time.perf_counter() - tc
+                step += 1
+                if step % cfg.log_every == 0 or step == cfg.steps:
+                    metrics_file.write(json.dumps({"step": step, "time": round(time.perf_counter() - t0, 3), **m})
+                                       + "\n")
+                    metrics_file.flush()
+                if progress:
+                    progress(1)
+            if hasattr(method, "after_batch"):
+                method.after_batch()
+            if step % cfg.checkpoint_every < updates_per_batch or step >= cfg.steps:
+                save_checkpoint()
+    finally:
+        metrics_file.close()
+    if opt is None:
+        save_checkpoint()
+    from mmds import encoders
+
+    enc = method.export_encoder()
+    encoders.export(enc, out / "encoder", method=cfg.method, frame_stack=cfg.frame_stack,
+                    normalisation=_normalisation(loader), dataset=str(Path(cfg.data).resolve()),
+                    dataset_fingerprint=cache.meta["fingerprint"], steps=step)
+    _plot_losses(out)
+    wall = time.perf_counter() - t0
+    summary = {"method": cfg.method, "encoder": cfg.encoder, "steps": step, "seconds": round(wall, 2),
+               "out": str(out.resolve()), "encoder_path": str((out / "encoder").resolve()),
+               "final": _last_metrics(out), "compute_seconds": round(compute, 2),
+               "data_wait_seconds": round(loader.wait_seconds, 3),  # after the first (warm-up) batch
+               "data_wait_fraction": round(loader.wait_seconds / max(compute, 1e-9), 4) if step else 0.0,
+               "batches_waited_for": round(loader.wait_fraction, 3)}
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+def _normalisation(loader) -> dict:
+    return {k: ({"kind": "depth", **loader.depth[k]} if k in loader.depth else {"kind": "rgb", "scale": 1 / 255})
+            for k in loader.streams}
+
+
+def _last_metrics(out: Path) -> dict:
+    p = out / "metrics.jsonl"
+    lines = p.read_text().splitlines() if p.is_file() else []
+    return json.loads(lines[-1]) if lines else {}
+
+
+def _plot_losses(out: Path) -> None:
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()] \
+        if (out / "metrics.jsonl").is_file() else []
+    if not rows:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k in rows[-1] if k not in ("step", "time")]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3), squeeze=False)
+    steps = np.array([r["step"] for r in rows])
+    for ax, k in zip(axes[0], keys, strict=True):
+        ax.plot(steps, [r.get(k, np.nan) for r in rows])
+        ax.set_xlabel("step")
+        ax.set_title(k)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "loss.png", dpi=100)
+    plt.close(fig)

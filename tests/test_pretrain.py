@@ -1,0 +1,200 @@
+"""Decoded cache, batch loader, encoders, A2C, the trainer (exact resume) and the linear probe."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from mmds import encoders
+from mmds.datasets.cache import build_cache, fingerprint, load_cache
+from mmds.datasets.collect import CollectConfig, collect
+from mmds.datasets.lerobot_io import open_dataset
+from mmds.datasets.loader import BatchLoader, LoaderConfig
+from mmds.errors import MmdsError
+from mmds.pretrain import PretrainConfig, pretrain
+
+RGB, DEPTH = "observation.images.fixed", "observation.images.fixed_depth"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pt") / "ds"
+    collect(CollectConfig(out=str(root), episodes=3, max_steps=10, size=64, modalities=("rgb", "depth", "state")))
+    return root
+
+
+def test_cache_equals_what_lerobot_reads(data):
+    cache = load_cache(data)
+    assert cache.n_frames == 30 and cache.image_keys == [RGB, DEPTH]
+    assert cache.arrays[RGB].shape == (30, 3, 64, 64) and cache.arrays[RGB].dtype == np.uint8
+    ds = open_dataset(data)
+    loader = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0))
+    for i in (0, 13, 29):
+        item = ds[i]
+        obs, _ = loader._images(np.array([i]), loader._draw_augmentation(1))
+        np.testing.assert_allclose(obs[RGB][0].numpy(), item[RGB].numpy(), atol=1e-6)
+        depth_m = obs[DEPTH][0].numpy() * loader.depth[DEPTH]["clip"]
+        want = np.clip(item[DEPTH].numpy(), 0, loader.depth[DEPTH]["clip"])
+        np.testing.assert_allclose(depth_m, want, atol=1e-5)
+        np.testing.assert_array_equal(cache.arrays["observation.state"][i], item["observation.state"].numpy())
+
+
+def test_cache_is_rebuilt_when_the_dataset_changes_and_never_half_written(data, tmp_path):
+    import shutil
+
+    root = tmp_path / "copy"
+    shutil.copytree(data, root)
+    first = load_cache(root).path
+    (root / "meta" / "mmds.json").write_text((root / "meta" / "mmds.json").read_text() + " ")
+    assert fingerprint(root) != first.name
+    second = load_cache(root).path
+    assert second != first and not first.exists() and second.is_dir()
+
+    def boom(n):
+        raise KeyboardInterrupt
+
+    (root / "meta" / "mmds.json").write_text((root / "meta" / "mmds.json").read_text() + " ")
+    with pytest.raises(KeyboardInterrupt):
+        build_cache(root, progress=boom)
+    assert not list((root / ".mmds" / "cache").glob("*.tmp"))
+    with pytest.raises(MmdsError, match="no decoded cache"):
+        load_cache(root, build=False)
+    with pytest.raises(MmdsError, match="not a LeRobot v3 dataset"):
+        load_cache(tmp_path)
+
+
+def test_loader_stacks_transitions_and_aligned_augmentation(data):
+    cache = load_cache(data)
+    plain = BatchLoader(cache, LoaderConfig(frame_stack=3, kind="transition", pad=0, batch_size=64, seed=1))
+    b = plain.sample()
+    assert b["obs"][RGB].shape == (64, 9, 64, 64) and b["obs"][DEPTH].shape == (64, 3, 64, 64)
+    assert b["action"].shape == (64, 1) and b["reward"].shape == (64,)
+    ep = cache.arrays["episode_index"]
+    assert all(ep[i] == ep[i + 1] for i in b["index"].numpy())  # transitions stay inside episodes
+    # o_t+1 is o_t shifted by one frame
+    torch.testing.assert_close(b["next_obs"][RGB][:, :6], b["obs"][RGB][:, 3:])
+    # frames before an episode's start repeat its first frame
+    obs, _ = plain._images(np.array([10]), plain._draw_augmentation(1))
+    torch.testing.assert_close(obs[RGB][0, 0:3], obs[RGB][0, 6:9])
+    assert b["obs"][RGB].min() >= 0 and b["obs"][RGB].max() <= 1 and b["obs"][DEPTH].max() <= 1
+    # the same shift and flip for RGB and depth of a sample
+    aug_loader = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=4, hflip=1.0, batch_size=8))
+    idx = np.arange(8)
+    aug = aug_loader._draw_augmentation(8)
+    shifted, _ = aug_loader._images(idx, aug)
+    ref, _ = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0))._images(
+        idx, {"dx": None, "dy": None, "hflip": np.zeros(8, bool), "vflip": np.zeros(8, bool), "drop": None})
+    for key in (RGB, DEPTH):
+        for i in range(8):
+            padded = torch.nn.functional.pad(ref[key][i:i + 1], (4, 4, 4, 4), mode="replicate")[0]
+            dy, dx = aug["dy"][i], aug["dx"][i]
+            want = padded[:, dy:dy + 64, dx:dx + 64].flip(-1)
+            torch.testing.assert_close(shifted[key][i], want, msg=f"{key} {i}")
+    drop = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0, modality_dropout=1.0, batch_size=32))
+    d = drop.sample()["obs"]
+    zero = torch.stack([(d[k].flatten(1).abs().sum(1) == 0) for k in (RGB, DEPTH)], 1)
+    assert (zero.sum(1) == 1).all()  # exactly one stream masked per sample, never both
+    with pytest.raises(MmdsError, match="no image stream"):
+        BatchLoader(cache, LoaderConfig(streams=("observation.images.nope",)))
+
+
+@pytest.mark.parametrize("arch,dim", [("conv4", 100), ("sagan", 512)])
+def test_encoders_build_export_and_load(arch, dim, tmp_path):
+    streams = {RGB: 9, DEPTH: 3}
+    enc = encoders.build(arch, streams, (64, 64))
+    x = {RGB: torch.rand(2, 9, 64, 64), DEPTH: torch.rand(2, 3, 64, 64)}
+    y = enc(x)
+    assert y.shape == (2, dim) and enc.feature_dim == dim
+    encoders.export(enc, tmp_path / "e", method="test", frame_stack=3)
+    back = encoders.load(tmp_path / "e")
+    torch.testing.assert_close(back(x), enc.eval()(x))
+    assert json.loads((tmp_path / "e" / "encoder.json").read_text())["format"] == "mmds-encoder/1"
+    with pytest.raises(MmdsError, match="not an exported encoder"):
+        encoders.load(tmp_path)
+    with pytest.raises(MmdsError, match="unknown encoder"):
+        encoders.build("vit", streams, (64, 64))
+    with pytest.raises(MmdsError, match="at least 64x64"):
+        encoders.build("sagan", streams, (32, 32))
+
+
+def test_a2c_trains_the_query_encoder_only_and_updates_keys_by_momentum():
+    from mmds.encoders.sagan import SelfAttention
+    from mmds.pretrain.a2c import A2C, A2CConfig
+
+    streams = {RGB: 3, DEPTH: 1}
+    torch.manual_seed(0)
+    m = A2C(encoders.build("sagan", streams, (64, 64)), streams, [RGB], A2CConfig(queue_size=16, momentum=0.9))
+    batch = {"obs": {RGB: torch.rand(4, 3, 64, 64), DEPTH: torch.rand(4, 1, 64, 64)}}
+    loss, metrics = m.loss(batch, torch.Generator().manual_seed(0))
+    loss.backward()
+    assert all(p.grad is not None for p in m.trainable())
+    assert all(p.grad is None and not p.requires_grad for p in m.encoder_k.parameters())
+    with torch.no_grad():
+        for p in m.trainable():
+            p.add_(1.0)
+    k_before = [p.clone() for p in m.encoder_k.parameters()]
+    m.after_step()
+    for kb, k, q in zip(k_before, m.encoder_k.parameters(), m.encoder_q.parameters(), strict=True):
+        torch.testing.assert_close(k, 0.9 * kb + 0.1 * q)
+    m.after_batch()
+    assert int(m.queue_ptr) == 4 and torch.allclose(m.queue[:4], m._last_keys)
+    assert any(isinstance(x, SelfAttention) for x in m.encoder_q.modules())
+    ablated = encoders.build("sagan", streams, (64, 64), attention=False)
+    assert not any(isinstance(x, SelfAttention) for x in ablated.modules())
+
+
+def test_pretrain_outputs_and_exact_resume(data, tmp_path):
+    kw = dict(method="a2c", data=str(data), encoder="conv4", batch_size=8, frame_stack=2, log_every=1,
+              checkpoint_every=1, options={"queue_size": 32, "updates_per_batch": 2})
+    straight = pretrain(PretrainConfig(out=str(tmp_path / "a"), steps=6, **kw))
+    assert straight["steps"] == 6
+    for name in ("config.json", "metrics.jsonl", "loss.png", "checkpoint.pt", "summary.json",
+                 "encoder/encoder.json", "encoder/model.safetensors"):
+        assert (tmp_path / "a" / name).is_file(), name
+    assert len((tmp_path / "a" / "metrics.jsonl").read_text().splitlines()) == 6
+    cfg = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert cfg["config"]["steps"] == 6 and "torch" in cfg["versions"]
+    pretrain(PretrainConfig(out=str(tmp_path / "b"), steps=4, **kw))
+    pretrain(PretrainConfig(out=str(tmp_path / "b"), steps=6, resume=True, **kw))
+    a, b = encoders.load(tmp_path / "a" / "encoder"), encoders.load(tmp_path / "b" / "encoder")
+    for (n, pa), pb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        torch.testing.assert_close(pa, pb, msg=n)
+    with pytest.raises(MmdsError, match="not empty"):
+        pretrain(PretrainConfig(out=str(tmp_path / "a"), steps=6, **kw))
+    with pytest.raises(MmdsError, match="unknown a2c option"):
+        pretrain(PretrainConfig(out=str(tmp_path / "c"), steps=1, **dict(kw, options={"bogus": 1})))
+
+
+def test_random_baseline_and_probe(data, tmp_path):
+    from mmds.pretrain.probe import probe, ridge_r2
+
+    s = pretrain(PretrainConfig(method="random", data=str(data), encoder="conv4", frame_stack=1,
+                                out=str(tmp_path / "r")))
+    assert s["steps"] == 0
+    report = probe(tmp_path / "r" / "encoder", data, out=tmp_path / "probe.json")
+    assert set(report["r2"]) == {"qpos[0]", "qpos[1]", "qvel[0]", "qvel[1]"}
+    assert report["test_episodes"] == 1 and np.isfinite(report["r2_mean"])
+    assert json.loads((tmp_path / "probe.json").read_text())["r2"] == report["r2"]
+    rng = np.random.default_rng(0)  # R^2 of the ridge fit on a known linear map
+    x = rng.normal(size=(200, 5))
+    y = np.c_[x @ np.arange(5.0), rng.normal(size=200)]
+    r2 = ridge_r2(x[:150], y[:150], x[150:], y[150:])
+    assert r2[0] > 0.999 and r2[1] < 0.1
+
+
+def test_cli_pretrain_and_probe_errors(data, tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "mmds.cli.app", *args], capture_output=True, text=True)
+
+    r = run("pretrain", "bogus", "--data", str(data), "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "unknown method 'bogus'" in r.stderr + r.stdout
+    r = run("pretrain", "a2c", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "y"))
+    assert r.returncode == 2 and "no such dataset folder" in r.stderr + r.stdout
+    r = run("probe", str(tmp_path), "--data", str(data))
+    assert r.returncode == 2 and "not an exported encoder" in r.stderr + r.stdout
+    r = run("pretrain", "a2c", "--data", str(data), "--option", "queue_size", "--out", str(tmp_path / "z"))
+    assert r.returncode == 2 and "expected key=value" in r.stderr + r.stdout
+    assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
