@@ -5,8 +5,8 @@ action, reward), from the same dataset (cartpole-swingup, 10 x 100 frames, recor
 ``mmds collect``). The baseline is what a user writes today: ``LeRobotDataset`` with
 ``delta_timestamps`` (frames t-2, t-1, t, t+1 of both video streams) in a ``torch`` ``DataLoader``
 with 2 workers, shuffled. Both are timed after a warm-up batch; the cache build is timed separately
-(it happens once per dataset). Also reports the fraction of a simulated training step (a fixed
-compute time) spent waiting for data with the prefetching loader.
+(it happens once per dataset). Also reports the fraction of a training loop (conv4 encoders of DrQ's
+size, forward + backward + Adam on each batch) spent waiting for the prefetching loader.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_loader.py [--batches 20] [--lerobot-batches 3]
 """
@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=20)
     ap.add_argument("--lerobot-batches", type=int, default=4)
     ap.add_argument("--batch-size", type=int, default=256)
-    ap.add_argument("--step-ms", type=float, default=50.0, help="simulated compute per training step")
+    ap.add_argument("--train-steps", type=int, default=8, help="training steps for the data-wait figure")
     args = ap.parse_args()
 
     import torch
@@ -59,17 +59,28 @@ def main() -> None:
         assert b["obs"][keys[0]].shape == (args.batch_size, 9, 84, 84), b["obs"][keys[0]].shape
         mmds_bps = 1 / statistics.median(times)
 
-        # prefetching: a training loop with a fixed step time
-        it = iter(BatchLoader(cache, LoaderConfig(batch_size=args.batch_size, frame_stack=3, kind="transition",
-                                                  seed=1)))
+        # prefetching under a real training step: conv4 encoders (DrQ size) forward + backward + Adam
+        from mmds import encoders
+
+        pl = BatchLoader(cache, LoaderConfig(batch_size=args.batch_size, frame_stack=3, kind="transition", seed=1))
+        enc = encoders.build("conv4", {k: pl.channels(k) for k in keys}, pl.image_size)
+        opt = torch.optim.Adam(enc.parameters(), lr=1e-4)
+        it = iter(pl)
         next(it)
-        waited, t_all = 0.0, time.perf_counter()
-        for _ in range(args.batches):
+        waited, stepped = 0.0, 0.0
+        t_all = time.perf_counter()
+        for _ in range(args.train_steps):
             t = time.perf_counter()
-            next(it)
-            waited += time.perf_counter() - t
-            time.sleep(args.step_ms / 1000)
+            b = next(it)
+            t1 = time.perf_counter()
+            loss = (enc(b["obs"]) - enc(b["next_obs"]).detach()).pow(2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            waited += t1 - t
+            stepped += time.perf_counter() - t1
         wait_frac = waited / (time.perf_counter() - t_all)
+        step_ms = 1000 * stepped / args.train_steps
 
         ds = open_dataset(root)
         dt = 1 / ds.meta.fps
@@ -104,7 +115,7 @@ def main() -> None:
           "samples/s)")
     print(f"  ratio                           {mmds_bps / lerobot_bps:8.1f}x  (goal >= 30)")
     print(f"  cache build (once)              {cache_s:8.2f} s for 1000 frames")
-    print(f"  data wait with prefetch, {args.step_ms:.0f} ms steps: {100 * wait_frac:.1f}% of the loop")
+    print(f"  training loop (conv4 step {step_ms:.0f} ms): waiting for data {100 * wait_frac:.1f}% of the time")
 
 
 if __name__ == "__main__":

@@ -134,7 +134,7 @@ class BatchLoader:
             raw = np.asarray(self.cache.arrays[key][frames.ravel()])  # (B*W_, C, H, W), stored dtype
             C = raw.shape[1]
             raw = self._geometric(raw.reshape(B, W_ * C, *raw.shape[2:]), aug)  # before scaling: cheaper
-            x = self._normalise(key, torch.from_numpy(raw))
+            x = self._normalise(key, raw)
             if key not in self.depth and self.cfg.color_jitter > 0:
                 x = self._jitter(x, aug, W_)
             if drop is not None:
@@ -144,15 +144,22 @@ class BatchLoader:
                 out_next[key] = x[:, C:].to(self.cfg.device, non_blocking=True)
         return out, out_next
 
-    def _normalise(self, key: str, raw: torch.Tensor) -> torch.Tensor:
+    def _normalise(self, key: str, raw: np.ndarray) -> torch.Tensor:
+        """Stored values -> float32 inputs: RGB / 255; depth codes -> metres (lerobot's
+        ``dequantize_depth``), clipped to ``clip`` and divided by it (Depth Matters §3.5)."""
+        x = torch.from_numpy(raw)
         if key not in self.depth:
-            return raw.float().div_(255.0)
+            return x.float().mul_(1.0 / 255.0)
+        p = self.depth[key]
+        if not p["use_log"]:  # linear codes: metres = min + code / 4095 (max - min), in one affine pass
+            from lerobot.datasets.depth_utils import DEPTH_QMAX
+
+            scale = (p["depth_max"] - p["depth_min"]) / DEPTH_QMAX / p["clip"]
+            return x.float().mul_(scale).add_(p["depth_min"] / p["clip"]).clamp_(0.0, 1.0)
         from lerobot.datasets.depth_utils import dequantize_depth
 
-        p = self.depth[key]
-        metres = dequantize_depth(raw.reshape(-1, 1, *raw.shape[-2:]), depth_min=p["depth_min"],
-                                  depth_max=p["depth_max"], shift=p["shift"], use_log=bool(p["use_log"]),
-                                  output_unit="m", output_tensor=True).reshape(raw.shape)
+        metres = dequantize_depth(x.reshape(-1, 1, *x.shape[-2:]), depth_min=p["depth_min"], depth_max=p["depth_max"],
+                                  shift=p["shift"], use_log=True, output_unit="m", output_tensor=True).reshape(x.shape)
         metres = torch.nan_to_num(metres.float(), nan=0.0, posinf=0.0, neginf=0.0)
         return metres.clamp_(0.0, p["clip"]).div_(p["clip"])
 
@@ -173,18 +180,13 @@ class BatchLoader:
         """Random shift (DrQ: edge-pad by ``pad``, crop back at a per-sample offset) and flips, on
         (B, C, H, W) arrays in their stored dtype; the same draw for every stream of a sample."""
         pad = self.cfg.pad
-        B, C, H, W = x.shape
         if pad:
-            padded = _edge_pad(x, pad)
-            out = np.empty_like(x)
-            for i, (dy, dx) in enumerate(zip(aug["dy"], aug["dx"], strict=True)):
-                out[i] = padded[i, :, dy:dy + H, dx:dx + W]
-            x = out
+            x = _shift_edge(x, aug["dy"] - pad, aug["dx"] - pad)
         if aug["hflip"].any():
             x[aug["hflip"]] = x[aug["hflip"]][..., ::-1]
         if aug["vflip"].any():
             x[aug["vflip"]] = x[aug["vflip"]][..., ::-1, :]
-        return np.ascontiguousarray(x)
+        return x
 
     def _jitter(self, x: torch.Tensor, aug: dict, stack: int) -> torch.Tensor:
         B = x.shape[0]
@@ -228,6 +230,28 @@ class BatchLoader:
     def wait_fraction(self) -> float:
         """Fraction of batches after the first that the consumer had to wait for."""
         return self.waits / max(1, self.batches - 1)
+
+
+def _shift_edge(x: np.ndarray, sy: np.ndarray, sx: np.ndarray) -> np.ndarray:
+    """``out[i] = x[i]`` moved by (sy[i], sx[i]) pixels with edge replication: the same as cropping
+    an edge-padded image at offset (pad + sy, pad + sx), in one pass and without the padded copy."""
+    B, C, H, W = x.shape
+    out = np.empty_like(x)
+    for i in range(B):
+        dy, dx = int(sy[i]), int(sx[i])
+        r0, r1 = max(0, -dy), min(H, H - dy)  # rows of out whose source row y + dy is inside
+        c0, c1 = max(0, -dx), min(W, W - dx)
+        o, src = out[i], x[i]
+        o[:, r0:r1, c0:c1] = src[:, r0 + dy:r1 + dy, c0 + dx:c1 + dx]
+        if c0:
+            o[:, r0:r1, :c0] = o[:, r0:r1, c0:c0 + 1]
+        if c1 < W:
+            o[:, r0:r1, c1:] = o[:, r0:r1, c1 - 1:c1]
+        if r0:
+            o[:, :r0] = o[:, r0:r0 + 1]
+        if r1 < H:
+            o[:, r1:] = o[:, r1 - 1:r1]
+    return out
 
 
 def _edge_pad(x: np.ndarray, p: int) -> np.ndarray:
