@@ -198,3 +198,43 @@ def test_cli_pretrain_and_probe_errors(data, tmp_path):
     r = run("pretrain", "a2c", "--data", str(data), "--option", "queue_size", "--out", str(tmp_path / "z"))
     assert r.returncode == 2 and "expected key=value" in r.stderr + r.stdout
     assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path):
+    kw = dict(method="a2c", data=str(data), encoder="conv4", batch_size=8, frame_stack=1, checkpoint_every=1,
+              out=str(tmp_path / "n"))
+    pretrain(PretrainConfig(steps=2, options={"queue_size": 16, "updates_per_batch": 1}, **kw))
+    with pytest.raises(MmdsError, match=r"loss became nan at step 2.*checkpoint\.pt"):
+        pretrain(PretrainConfig(steps=4, resume=True, options={"queue_size": 16, "updates_per_batch": 1,
+                                                               "temperature": 0.0}, **kw))
+    ck = torch.load(tmp_path / "n" / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+
+
+def test_kill_9_then_resume_gives_the_uninterrupted_result(data, tmp_path):
+    import os
+    import signal
+    import time
+
+    args = ["pretrain", "a2c", "--data", str(data), "--encoder", "conv4", "--batch-size", "8", "--frame-stack", "1",
+            "--checkpoint-every", "1", "--option", "queue_size=16", "--option", "updates_per_batch=1"]
+    straight = tmp_path / "straight"
+    subprocess.run([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "120", "--out", str(straight)],
+                   check=True, capture_output=True)
+    killed = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "120", "--out", str(killed)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (killed / "checkpoint.pt").exists():
+        time.sleep(0.05)
+    time.sleep(0.1)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    step = torch.load(killed / "checkpoint.pt", weights_only=False)["step"]
+    assert 1 <= step < 120 and not (killed / "encoder").exists()
+    r = subprocess.run([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "120", "--out", str(killed),
+                        "--resume"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = encoders.load(straight / "encoder"), encoders.load(killed / "encoder")
+    for (n, pa), pb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        torch.testing.assert_close(pa, pb, msg=n)
