@@ -238,3 +238,53 @@ def test_kill_9_then_resume_gives_the_uninterrupted_result(data, tmp_path):
     a, b = encoders.load(straight / "encoder"), encoders.load(killed / "encoder")
     for (n, pa), pb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
         torch.testing.assert_close(pa, pb, msg=n)
+
+
+def _grads(module) -> dict[str, bool]:
+    return {n: p.grad is not None and bool(p.grad.abs().sum() > 0) for n, p in module.named_parameters()}
+
+
+def test_baselines_route_gradients_to_exactly_their_parameters():
+    from mmds.pretrain.ae import AEConfig, AutoEncoder
+    from mmds.pretrain.curl import CURL, CURLConfig
+    from mmds.pretrain.deepmdp import DeepMDP, DeepMDPConfig
+
+    streams = {RGB: 3, DEPTH: 1}
+    obs = {RGB: torch.rand(6, 3, 32, 32), DEPTH: torch.rand(6, 1, 32, 32)}
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    curl = CURL(encoders.build("conv4", streams, (32, 32)), CURLConfig())
+    curl.loss({"obs": obs}, gen)[0].backward()
+    assert curl.W.grad is not None and all(_grads(curl.encoder_q).values())
+    assert not any(p.requires_grad for p in curl.encoder_k.parameters())
+    ae = AutoEncoder(encoders.build("conv4", streams, (32, 32)), AEConfig(), streams=streams, image_size=(32, 32))
+    loss, m = ae.loss({"obs": obs}, gen)
+    assert {"rec/fixed", "rec/fixed_depth"} <= set(m)
+    loss.backward()
+    assert all(_grads(ae).values())
+    dm = DeepMDP(encoders.build("conv4", streams, (32, 32)), DeepMDPConfig(reward_weight=0.0), action_dim=1)
+    batch = {"obs": obs, "next_obs": obs, "action": torch.rand(6, 1), "reward": torch.rand(6)}
+    dm.loss(batch, gen)[0].backward()  # transition term only
+    assert all(_grads(dm.encoder).values()) and all(_grads(dm.transition).values())
+    assert not any(_grads(dm.reward).values()) and not any(p.requires_grad for p in dm.target.parameters())
+    dm.zero_grad()
+    dm.cfg.reward_weight = 1.0
+    z = dm.encoder(obs)
+    torch.nn.functional.mse_loss(dm.reward(torch.cat([z, batch["action"]], 1)).squeeze(1), batch["reward"]).backward()
+    assert all(_grads(dm.reward).values()) and not any(_grads(dm.transition).values())
+    before = [p.clone() for p in dm.target.parameters()]
+    with torch.no_grad():
+        for p in dm.encoder.parameters():
+            p.add_(1.0)
+    dm.after_step()
+    for b, t, o in zip(before, dm.target.parameters(), dm.encoder.parameters(), strict=True):
+        torch.testing.assert_close(t, 0.99 * b + 0.01 * o)
+
+
+@pytest.mark.parametrize("method", ["curl", "ae", "deepmdp"])
+def test_every_baseline_trains_and_exports(method, data, tmp_path):
+    s = pretrain(PretrainConfig(method=method, data=str(data), encoder="conv4", steps=2, batch_size=8,
+                                frame_stack=2, out=str(tmp_path / method), log_every=1))
+    assert s["steps"] == 2 and np.isfinite(s["final"]["loss"])
+    enc = encoders.load(tmp_path / method / "encoder")
+    assert enc.mmds_config["method"] == method and enc.feature_dim == 100

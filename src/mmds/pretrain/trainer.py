@@ -25,7 +25,7 @@ import torch
 from mmds.errors import MmdsError, choose
 from mmds.versions import versions
 
-METHODS = ("a2c", "random")
+METHODS = ("a2c", "curl", "ae", "deepmdp", "random")
 
 
 @dataclass
@@ -59,31 +59,43 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], image_size, device):
+def _method_table() -> dict:
+    """name -> (method class, config class); importing each module only when used."""
+    from mmds.pretrain.a2c import A2C, A2CConfig
+    from mmds.pretrain.ae import AEConfig, AutoEncoder
+    from mmds.pretrain.curl import CURL, CURLConfig
+    from mmds.pretrain.deepmdp import DeepMDP, DeepMDPConfig
+
+    return {"a2c": (A2C, A2CConfig), "curl": (CURL, CURLConfig), "ae": (AutoEncoder, AEConfig),
+            "deepmdp": (DeepMDP, DeepMDPConfig)}
+
+
+def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], image_size, action_dim: int,
+                  device):
     from mmds import encoders
 
     kwargs = {"attention": False} if cfg.no_attention and cfg.encoder == "sagan" else {}
     torch.manual_seed(cfg.seed)
     enc = encoders.build(cfg.encoder, streams, image_size, **kwargs)
-    if cfg.method == "a2c":
-        from mmds.pretrain.a2c import A2C, A2CConfig
-
-        known = {f.name for f in dataclasses.fields(A2CConfig)}
-        bad = sorted(set(cfg.options) - known)
-        if bad:
-            raise MmdsError(f"unknown a2c option {bad[0]!r}: choose from {', '.join(sorted(known))}")
-        mcfg = A2CConfig(**cfg.options)
-        if cfg.lr is not None:
-            mcfg.lr = cfg.lr
-        if cfg.batch_size is not None:
-            mcfg.batch_size = cfg.batch_size
-        mcfg.attention = not cfg.no_attention
-        return A2C(enc, streams, rgb, mcfg, seed=cfg.seed).to(device), mcfg
     if cfg.method == "random":
         from mmds.pretrain.random_encoder import RandomEncoder
 
         return RandomEncoder(enc).to(device), None
-    raise choose("method", cfg.method, METHODS)
+    cls, config_cls = _method_table()[cfg.method]
+    known = {f.name for f in dataclasses.fields(config_cls)}
+    bad = sorted(set(cfg.options) - known)
+    if bad:
+        raise MmdsError(f"unknown {cfg.method} option {bad[0]!r}: choose from {', '.join(sorted(known))}")
+    mcfg = config_cls(**cfg.options)
+    if cfg.lr is not None:
+        mcfg.lr = cfg.lr
+    if cfg.batch_size is not None:
+        mcfg.batch_size = cfg.batch_size
+    if hasattr(mcfg, "attention"):
+        mcfg.attention = not cfg.no_attention
+    if cfg.method == "a2c":
+        return cls(enc, streams, rgb, mcfg, seed=cfg.seed).to(device), mcfg
+    return cls(enc, mcfg, streams=streams, image_size=image_size, action_dim=action_dim).to(device), mcfg
 
 
 def pretrain(cfg: PretrainConfig, progress=None) -> dict:
@@ -114,7 +126,8 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
     loader = BatchLoader(cache, lcfg)
     streams = {k: loader.channels(k) for k in loader.streams}
     rgb = [k for k in loader.streams if k not in loader.depth]
-    method, mcfg = _build_method(cfg, streams, rgb, loader.image_size, device)
+    action_dim = int(np.prod(cache.arrays["action"].shape[1:])) if "action" in cache.arrays else 0
+    method, mcfg = _build_method(cfg, streams, rgb, loader.image_size, action_dim, device)
     batch_size = getattr(mcfg, "batch_size", 256) if mcfg else 256
     loader.cfg.batch_size = batch_size
     if hasattr(method, "batch_kind") and method.batch_kind != loader.cfg.kind:
