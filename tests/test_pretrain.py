@@ -288,3 +288,20 @@ def test_every_baseline_trains_and_exports(method, data, tmp_path):
     assert s["steps"] == 2 and np.isfinite(s["final"]["loss"])
     enc = encoders.load(tmp_path / method / "encoder")
     assert enc.mmds_config["method"] == method and enc.feature_dim == 100
+
+
+def test_torchrun_two_processes_gloo_stay_in_sync(data, tmp_path):
+    out = tmp_path / "ddp"
+    args = ["-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mmds", "pretrain", "a2c",
+            "--data", str(data), "--encoder", "conv4", "--steps", "4", "--batch-size", "16", "--frame-stack", "1",
+            "--option", "queue_size=64", "--option", "updates_per_batch=1", "--device", "cpu", "--out", str(out)]
+    r = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["world_size"] == 2 and s["replicas_in_sync"] and s["steps"] == 4
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 1  # rank 0 logs (every 10 steps + the last)
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert len(ck["ranks"]) == 2 and ck["ranks"][0]["loader_rng"] != ck["ranks"][1]["loader_rng"]
+    with pytest.raises(MmdsError, match="written by 2 process"):
+        pretrain(PretrainConfig(method="a2c", data=str(data), encoder="conv4", steps=6, batch_size=16, frame_stack=1,
+                                resume=True, out=str(out), options={"queue_size": 64, "updates_per_batch": 1}))

@@ -296,10 +296,13 @@ def pretrain(
                          checkpoint_every=checkpoint_every, options=_options(option))
     with LazyBar(steps, "steps", f"pretraining {method}", console, rate=True) as advance:
         summary = run_pretrain(cfg, progress=advance)
+    if "rank" in summary:  # a non-zero torchrun rank: rank 0 reports
+        return
     final = summary.get("final") or {}
     shown = ", ".join(f"{k} {v:.4g}" for k, v in final.items() if k not in ("step", "time"))
     out.print(f"[bold green]pretrained[/] {method}/{encoder}: {summary['steps']} steps in {summary['seconds']:.1f} s"
-              + (f" ({shown})" if shown else "") + f", data wait {100 * summary['data_wait_fraction']:.1f}%")
+              + (f" ({shown})" if shown else "") + f", data wait {100 * summary['data_wait_fraction']:.1f}%"
+              + (f", {summary['world_size']} processes" if summary["world_size"] > 1 else ""))
     out.print(f"encoder: {summary['encoder_path']}")
 
 

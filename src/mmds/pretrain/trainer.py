@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -99,11 +98,8 @@ def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], 
 
 
 def pretrain(cfg: PretrainConfig, progress=None) -> dict:
-    """Train ``cfg.method`` on the dataset ``cfg.data``; returns the summary (also in summary.json)."""
-    from mmds.datasets.cache import load_cache
-    from mmds.datasets.layout import write_json_atomic
-    from mmds.datasets.loader import BatchLoader, LoaderConfig
-
+    """Train ``cfg.method`` on the dataset ``cfg.data``; returns the summary (also in summary.json).
+    Under ``torchrun`` every process trains a data-parallel replica (:mod:`mmds.pretrain.distributed`)."""
     if cfg.method not in METHODS:
         raise choose("method", cfg.method, METHODS)
     if cfg.steps < 0:
@@ -116,31 +112,55 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
         raise MmdsError(f"--resume: {out} holds no checkpoint.pt")
     if not cfg.data or not Path(cfg.data).is_dir():
         raise MmdsError(f"--data {cfg.data!r}: no such dataset folder")
+    from mmds.pretrain.distributed import init_distributed
+
     device = _device(cfg.device)
+    dist = init_distributed(device)
+    device = dist.device(device)
+    try:
+        return _pretrain(cfg, progress, dist, device, out, ckpt_path)
+    finally:
+        dist.close()
+
+
+def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path: Path) -> dict:
+    from mmds.datasets.cache import load_cache
+    from mmds.datasets.layout import write_json_atomic
+    from mmds.datasets.loader import BatchLoader, LoaderConfig
+
+    if dist.main:
+        load_cache(cfg.data)  # rank 0 builds the cache; the others wait, then open it
+    dist.barrier()
     cache = load_cache(cfg.data)
     if not cache.image_keys:
         raise MmdsError(f"{cfg.data} has no image streams to pretrain on")
     # the same normalised inputs the exported encoder will see; method augmentations come on top
-    lcfg = LoaderConfig(streams=cfg.streams, frame_stack=cfg.frame_stack, kind="obs", pad=0, seed=cfg.seed,
-                        device=str(device))
+    lcfg = LoaderConfig(streams=cfg.streams, frame_stack=cfg.frame_stack, kind="obs", pad=0,
+                        seed=cfg.seed + 1000 * dist.rank, device=str(device))
     loader = BatchLoader(cache, lcfg)
     streams = {k: loader.channels(k) for k in loader.streams}
     rgb = [k for k in loader.streams if k not in loader.depth]
     action_dim = int(np.prod(cache.arrays["action"].shape[1:])) if "action" in cache.arrays else 0
     method, mcfg = _build_method(cfg, streams, rgb, loader.image_size, action_dim, device)
     batch_size = getattr(mcfg, "batch_size", 256) if mcfg else 256
-    loader.cfg.batch_size = batch_size
+    if batch_size % dist.world:
+        raise MmdsError(f"--batch-size {batch_size} does not split over {dist.world} processes")
+    loader.cfg.batch_size = batch_size // dist.world  # per process; the global batch is batch_size
+    dist.broadcast_parameters(method)
     if hasattr(method, "batch_kind") and method.batch_kind != loader.cfg.kind:
         loader.cfg.kind = method.batch_kind
     updates_per_batch = getattr(mcfg, "updates_per_batch", 1) if mcfg else 1
     params = method.trainable() if hasattr(method, "trainable") else []
     opt = torch.optim.Adam(params, lr=mcfg.lr) if params else None
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    gen = torch.Generator().manual_seed(cfg.seed + 1 + 1000 * dist.rank)
     step = 0
-    out.mkdir(parents=True, exist_ok=True)
+    dist.barrier()  # every rank has checked the output folder before rank 0 writes into it
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)
     resolved = {"config": cfg.to_dict(), "method_config": dataclasses.asdict(mcfg) if mcfg else {},
                 "loader": dataclasses.asdict(loader.cfg), "streams": streams, "image_size": list(loader.image_size),
-                "dataset_fingerprint": cache.meta["fingerprint"], "versions": versions(), "command": sys.argv}
+                "dataset_fingerprint": cache.meta["fingerprint"], "versions": versions(), "command": sys.argv,
+                "world_size": dist.world}
     if cfg.resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         if ck["config"]["method"] != cfg.method or ck["config"]["encoder"] != cfg.encoder:
@@ -148,24 +168,31 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
         method.load_state_dict(ck["model"])
         if opt is not None:
             opt.load_state_dict(ck["optimizer"])
-        gen.set_state(ck["generator"])
+        ranks = ck.get("ranks", [{"generator": ck["generator"], "loader_rng": ck["loader_rng"]}])
+        if len(ranks) != dist.world:
+            raise MmdsError(f"--resume: the checkpoint was written by {len(ranks)} process(es); resume with "
+                            f"{len(ranks)}, not {dist.world}")
+        gen.set_state(ranks[dist.rank]["generator"])
         torch.set_rng_state(ck["torch_rng"])
-        loader.rng.bit_generator.state = ck["loader_rng"]
+        loader.rng.bit_generator.state = ranks[dist.rank]["loader_rng"]
         step = int(ck["step"])
-    write_json_atomic(out / "config.json", resolved)
+    if dist.main:
+        write_json_atomic(out / "config.json", resolved)
     data_position = loader.rng.bit_generator.state  # of the next batch to train on
 
     def save_checkpoint():
-        nonlocal data_position
+        ranks = dist.gather_objects({"generator": gen.get_state(), "loader_rng": data_position})
+        if not dist.main:
+            return
         tmp = ckpt_path.with_name("checkpoint.pt.tmp")
         torch.save({"model": method.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
                     "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                    "loader_rng": data_position, "config": cfg.to_dict()}, tmp)
+                    "loader_rng": data_position, "ranks": ranks, "config": cfg.to_dict()}, tmp)
         tmp.replace(ckpt_path)
 
     t0, compute = time.perf_counter(), 0.0
     batches = iter(loader) if opt is not None and step < cfg.steps else None  # prefetching thread
-    metrics_file = open(out / "metrics.jsonl", "a")  # noqa: SIM115 - closed below
+    metrics_file = open(out / "metrics.jsonl", "a") if dist.main else None  # noqa: SIM115 - closed below
     try:
         while opt is not None and step < cfg.steps:
             batch = next(batches)
@@ -175,31 +202,38 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
                     break
                 tc = time.perf_counter()
                 loss, m = method.loss(batch, gen)
-                if not math.isfinite(loss.item()):
+                if not dist.all_finite(loss.item()):
                     raise MmdsError(f"loss became {loss.item()} at step {step}: training stopped, the last good "
                                     f"checkpoint is {ckpt_path if ckpt_path.exists() else 'not written yet'}; "
                                     "lower --lr or check the data")
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
+                dist.average_gradients(params)
                 opt.step()
                 if hasattr(method, "after_step"):
                     method.after_step()
                 compute += time.perf_counter() - tc
                 step += 1
-                if step % cfg.log_every == 0 or step == cfg.steps:
+                if metrics_file and (step % cfg.log_every == 0 or step == cfg.steps):
                     metrics_file.write(json.dumps({"step": step, "time": round(time.perf_counter() - t0, 3), **m})
                                        + "\n")
                     metrics_file.flush()
-                if progress:
+                if progress and dist.main:
                     progress(1)
+            if dist.active and getattr(method, "_last_keys", None) is not None:
+                method._last_keys = dist.gather_cat(method._last_keys)  # every rank's keys into the queue
             if hasattr(method, "after_batch"):
                 method.after_batch()
             if step % cfg.checkpoint_every < updates_per_batch or step >= cfg.steps:
                 save_checkpoint()
     finally:
-        metrics_file.close()
+        if metrics_file:
+            metrics_file.close()
     if opt is None:
         save_checkpoint()
+    in_sync = dist.in_sync(method)
+    if not dist.main:
+        return {"rank": dist.rank, "steps": step, "replicas_in_sync": in_sync}
     from mmds import encoders
 
     enc = method.export_encoder()
@@ -213,7 +247,8 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
                "final": _last_metrics(out), "compute_seconds": round(compute, 2),
                "data_wait_seconds": round(loader.wait_seconds, 3),  # after the first (warm-up) batch
                "data_wait_fraction": round(loader.wait_seconds / max(compute, 1e-9), 4) if step else 0.0,
-               "batches_waited_for": round(loader.wait_fraction, 3)}
+               "batches_waited_for": round(loader.wait_fraction, 3), "world_size": dist.world,
+               "replicas_in_sync": in_sync}
     write_json_atomic(out / "summary.json", summary)
     return summary
 
