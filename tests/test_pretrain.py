@@ -305,3 +305,37 @@ def test_torchrun_two_processes_gloo_stay_in_sync(data, tmp_path):
     with pytest.raises(MmdsError, match="written by 2 process"):
         pretrain(PretrainConfig(method="a2c", data=str(data), encoder="conv4", steps=6, batch_size=16, frame_stack=1,
                                 resume=True, out=str(out), options={"queue_size": 64, "updates_per_batch": 1}))
+
+
+def test_dmr_terms_train_exactly_their_parameters(data, tmp_path):
+    """Eq. 10 trains co + noise encoders + decoders, Eqs. 11/12 the co encoder + their head, and
+    Eq. 13 reaches the co-feature encoder (it did not in the released code)."""
+    from mmds.pretrain.dmr import DMR, DMRConfig
+
+    streams = {RGB: 3, DEPTH: 1}
+    obs = {RGB: torch.rand(6, 3, 32, 32), DEPTH: torch.rand(6, 1, 32, 32)}
+    batch = {"obs": obs, "next_obs": obs, "action": torch.rand(6, 1), "reward": torch.rand(6)}
+
+    def build(sub, dim):
+        return encoders.build("conv4", sub, (32, 32))
+
+    terms = {"w_rec": {"co", "noise", "decoders"}, "w_transition": {"co", "transition"},
+             "w_reward": {"co", "reward"}, "w_contrastive": {"co"}}
+    for term, trained in terms.items():
+        torch.manual_seed(0)
+        weights = {w: float(w == term) for w in terms}
+        # a high temperature: at initialisation z~ = z, so at tau = 0.1 Eq. 13 is ~0 with underflowing gradients
+        m = DMR(encoders.build("conv4", streams, (32, 32), fuse=True), DMRConfig(**weights, tau=50.0), streams=streams,
+                image_size=(32, 32), action_dim=1, build=build)
+        loss, metrics = m.loss(batch, torch.Generator().manual_seed(0))
+        assert {"reconstruction", "transition", "reward", "contrastive"} <= set(metrics)
+        loss.backward()
+        for part in ("co", "noise", "decoders", "transition", "reward"):
+            got = any(_grads(getattr(m, part)).values())
+            assert got == (part in trained), f"{term}: {part} {'got' if got else 'missed'} gradients"
+        assert not any(p.requires_grad for p in list(m.co_target.parameters()) + list(m.noise_target.parameters()))
+    s = pretrain(PretrainConfig(method="dmr", data=str(data), encoder="conv4", steps=2, batch_size=8, frame_stack=1,
+                                out=str(tmp_path / "dmr"), log_every=1))
+    assert np.isfinite(s["final"]["contrastive"])
+    enc = encoders.load(tmp_path / "dmr" / "encoder")
+    assert enc.mmds_config["kwargs"] == {"fuse": True} and enc.feature_dim == 50

@@ -29,15 +29,23 @@ class Conv4Trunk(nn.Module):
 
 
 class Conv4Encoder(nn.Module):
-    """``forward(obs: {stream: (B, C, H, W)}) -> (B, 50 * len(streams))``."""
+    """``forward(obs: {stream: (B, C, H, W)}) -> (B, 50 * len(streams))``; with ``fuse=True`` one
+    trunk over the streams concatenated on channels (early fusion) -> ``(B, 50)``."""
 
-    def __init__(self, streams: dict[str, int], image_size: tuple[int, int], feature_dim: int = 50):
+    def __init__(self, streams: dict[str, int], image_size: tuple[int, int], feature_dim: int = 50,
+                 fuse: bool = False):
         super().__init__()
-        self.streams = list(streams)
-        self.trunks = nn.ModuleDict({_mod_key(k): Conv4Trunk(c, image_size, feature_dim) for k, c in streams.items()})
-        self.feature_dim = feature_dim * len(streams)
+        self.streams, self.fuse = list(streams), fuse
+        if fuse:
+            self.trunks = nn.ModuleDict({"fused": Conv4Trunk(sum(streams.values()), image_size, feature_dim)})
+        else:
+            self.trunks = nn.ModuleDict({_mod_key(k): Conv4Trunk(c, image_size, feature_dim)
+                                         for k, c in streams.items()})
+        self.feature_dim = feature_dim * (1 if fuse else len(streams))
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        if self.fuse:
+            return self.trunks["fused"](torch.cat([obs[k] for k in self.streams], dim=1))
         return torch.cat([self.trunks[_mod_key(k)](obs[k]) for k in self.streams], dim=1)
 
 

@@ -24,7 +24,7 @@ import torch
 from mmds.errors import MmdsError, choose
 from mmds.versions import versions
 
-METHODS = ("a2c", "curl", "ae", "deepmdp", "random")
+METHODS = ("a2c", "dmr", "curl", "ae", "deepmdp", "random")
 
 
 @dataclass
@@ -64,9 +64,10 @@ def _method_table() -> dict:
     from mmds.pretrain.ae import AEConfig, AutoEncoder
     from mmds.pretrain.curl import CURL, CURLConfig
     from mmds.pretrain.deepmdp import DeepMDP, DeepMDPConfig
+    from mmds.pretrain.dmr import DMR, DMRConfig
 
     return {"a2c": (A2C, A2CConfig), "curl": (CURL, CURLConfig), "ae": (AutoEncoder, AEConfig),
-            "deepmdp": (DeepMDP, DeepMDPConfig)}
+            "deepmdp": (DeepMDP, DeepMDPConfig), "dmr": (DMR, DMRConfig)}
 
 
 def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], image_size, action_dim: int,
@@ -74,6 +75,8 @@ def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], 
     from mmds import encoders
 
     kwargs = {"attention": False} if cfg.no_attention and cfg.encoder == "sagan" else {}
+    if cfg.method == "dmr" and cfg.encoder == "conv4":
+        kwargs["fuse"] = True  # DMR's co-feature branch reads the concatenated modalities
     torch.manual_seed(cfg.seed)
     enc = encoders.build(cfg.encoder, streams, image_size, **kwargs)
     if cfg.method == "random":
@@ -94,7 +97,15 @@ def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], 
         mcfg.attention = not cfg.no_attention
     if cfg.method == "a2c":
         return cls(enc, streams, rgb, mcfg, seed=cfg.seed).to(device), mcfg
-    return cls(enc, mcfg, streams=streams, image_size=image_size, action_dim=action_dim).to(device), mcfg
+    def build(sub_streams: dict[str, int], dim: int):  # a per-modality encoder with the co-feature's size
+        sub = encoders.build(cfg.encoder, sub_streams, image_size)
+        if sub.feature_dim != dim:
+            raise MmdsError(f"{cfg.method}: per-modality {cfg.encoder} encoders give {sub.feature_dim}-d features, "
+                            f"the co-feature encoder {dim}-d")
+        return sub
+
+    return cls(enc, mcfg, streams=streams, image_size=image_size, action_dim=action_dim, build=build).to(device), \
+        mcfg
 
 
 def pretrain(cfg: PretrainConfig, progress=None) -> dict:
