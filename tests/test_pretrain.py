@@ -339,3 +339,36 @@ def test_dmr_terms_train_exactly_their_parameters(data, tmp_path):
     assert np.isfinite(s["final"]["contrastive"])
     enc = encoders.load(tmp_path / "dmr" / "encoder")
     assert enc.mmds_config["kwargs"] == {"fuse": True} and enc.feature_dim == 50
+
+
+def test_ddm_terms_train_exactly_their_parameters(data, tmp_path):
+    from mmds.pretrain.ddm import DDM, DDMConfig
+
+    streams = {RGB: 3, DEPTH: 1}
+    obs = {RGB: torch.rand(6, 3, 32, 32), DEPTH: torch.rand(6, 1, 32, 32)}
+    nxt = {RGB: torch.rand(6, 3, 32, 32), DEPTH: torch.rand(6, 1, 32, 32)}
+    batch = {"obs": obs, "next_obs": nxt, "action": torch.rand(6, 1), "reward": torch.rand(6)}
+    # parts of the model each term may train (encoder parts: trunks, consistent C_i, inconsistent U_i)
+    terms = {"w_mp": {"trunks", "consistent", "F"}, "w_tp": {"trunks", "consistent", "G"},
+             "w_orth": {"trunks", "inconsistent"}, "w_fp": {"trunks", "consistent", "inconsistent", "P"},
+             "w_r": {"trunks", "consistent", "inconsistent", "R"}}
+    for term, trained in terms.items():
+        torch.manual_seed(0)
+        m = DDM(encoders.build("dissected", streams, (32, 32)), DDMConfig(**{w: float(w == term) for w in terms}),
+                action_dim=1)
+        loss, metrics = m.loss(batch, torch.Generator())
+        assert {"mp", "tp", "orth", "fp", "r"} <= set(metrics)
+        loss.backward()
+        parts = {"trunks": m.encoder.trunks, "consistent": m.encoder.consistent,
+                 "inconsistent": m.encoder.inconsistent, "F": m.F, "G": m.G, "P": m.P, "R": m.R}
+        for name, part in parts.items():
+            got = any(_grads(part).values())
+            assert got == (name in trained), f"{term}: {name} {'got' if got else 'missed'} gradients"
+    with pytest.raises(MmdsError, match="at least 2 modalities"):
+        encoders.build("dissected", {RGB: 3}, (32, 32))
+    s = pretrain(PretrainConfig(method="ddm", data=str(data), encoder="conv4", steps=2, batch_size=8, frame_stack=1,
+                                out=str(tmp_path / "ddm"), log_every=1))
+    assert np.isfinite(s["final"]["loss"])
+    enc = encoders.load(tmp_path / "ddm" / "encoder")
+    x = {RGB: torch.rand(2, 3, 64, 64), DEPTH: torch.rand(2, 1, 64, 64)}
+    assert enc(x).shape == (2, 100) and enc.mmds_config["arch"] == "dissected"

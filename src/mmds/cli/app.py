@@ -265,7 +265,8 @@ def _options(pairs: list[str]) -> dict:
 
 @app.command()
 def pretrain(
-    method: Annotated[str, typer.Argument(help="Method: a2c, dmr; baselines curl, ae, deepmdp, random (untrained).")],
+    method: Annotated[str, typer.Argument(help="Method: a2c, dmr, ddm; baselines curl, ae, deepmdp, random "
+                                          "(untrained).")],
     data: Annotated[str, typer.Option(help="A LeRobot v3 dataset folder (from `mmds collect`).")] = "",
     encoder: Annotated[str, typer.Option(help="Encoder architecture: sagan (A2C Table 2, 512-d) or conv4 "
                                          "(DrQ, 50-d per stream).")] = "sagan",

@@ -35,8 +35,14 @@ def _sagan(streams, image_size, **kw):
     return SaganEncoder(streams, image_size, **kw)
 
 
+def _dissected(streams, image_size, **kw):
+    from mmds.encoders.dissected import DissectedEncoder
+
+    return DissectedEncoder(streams, image_size, **kw)
+
+
 #: name -> builder(streams: {feature: channels}, image_size: (H, W), **kwargs) -> nn.Module with feature_dim
-REGISTRY = {"conv4": _conv4, "sagan": _sagan}
+REGISTRY = {"conv4": _conv4, "sagan": _sagan, "dissected": _dissected}
 
 
 def build(arch: str, streams: dict[str, int], image_size: tuple[int, int], **kwargs) -> nn.Module:

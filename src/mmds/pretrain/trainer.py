@@ -24,7 +24,7 @@ import torch
 from mmds.errors import MmdsError, choose
 from mmds.versions import versions
 
-METHODS = ("a2c", "dmr", "curl", "ae", "deepmdp", "random")
+METHODS = ("a2c", "dmr", "ddm", "curl", "ae", "deepmdp", "random")
 
 
 @dataclass
@@ -63,11 +63,12 @@ def _method_table() -> dict:
     from mmds.pretrain.a2c import A2C, A2CConfig
     from mmds.pretrain.ae import AEConfig, AutoEncoder
     from mmds.pretrain.curl import CURL, CURLConfig
+    from mmds.pretrain.ddm import DDM, DDMConfig
     from mmds.pretrain.deepmdp import DeepMDP, DeepMDPConfig
     from mmds.pretrain.dmr import DMR, DMRConfig
 
     return {"a2c": (A2C, A2CConfig), "curl": (CURL, CURLConfig), "ae": (AutoEncoder, AEConfig),
-            "deepmdp": (DeepMDP, DeepMDPConfig), "dmr": (DMR, DMRConfig)}
+            "deepmdp": (DeepMDP, DeepMDPConfig), "dmr": (DMR, DMRConfig), "ddm": (DDM, DDMConfig)}
 
 
 def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], image_size, action_dim: int,
@@ -78,7 +79,10 @@ def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], 
     if cfg.method == "dmr" and cfg.encoder == "conv4":
         kwargs["fuse"] = True  # DMR's co-feature branch reads the concatenated modalities
     torch.manual_seed(cfg.seed)
-    enc = encoders.build(cfg.encoder, streams, image_size, **kwargs)
+    if cfg.method == "ddm":  # per-modality trunks of the chosen architecture, dissected
+        enc = encoders.build("dissected", streams, image_size, trunk=cfg.encoder)
+    else:
+        enc = encoders.build(cfg.encoder, streams, image_size, **kwargs)
     if cfg.method == "random":
         from mmds.pretrain.random_encoder import RandomEncoder
 

@@ -1,0 +1,79 @@
+"""DDM: dissected dynamics modelling of consistent and inconsistent features, d >= 2 modalities.
+
+With the ``dissected`` encoder (per-modality trunks, consistent z_bar^i and inconsistent z_hat^i
+branches, z_tilde^i = z_bar^i + z_hat^i, Eq. 10):
+
+    L_mp   = sum_i || F_i({z_bar^j_t | j != i}) - z_bar^i_t ||                 (Eqs. 4, 8)
+    L_tp   = sum_i || G_i({z_bar^j_t | j != i}, a_t) - sg(z_bar^i_t+1) ||^2    (Eqs. 5, 8)
+    L_orth = sum_{i<j} (z_hat^i_t . z_hat^j_t)^2                              (Eqs. 7, 9)
+    L_fp   = sum_i || P_i(z_tilde^i_t, a_t) - sg(z_tilde^i_t+1) ||^2           (Eq. 11)
+    L_r    = || R(z_t, a_t) - r_t ||,  z_t = [z_tilde^1_t, ..., z_tilde^d_t]    (Eq. 12)
+
+summed with unit weights (Eq. 13 without the SAC terms, which belong to evaluation). F_i, G_i,
+P_i, R are MLPs (two hidden layers of 256). The next-step targets are detached (the paper does not
+say; a stop-gradient target keeps the predictions from collapsing both sides). Norms are per
+sample, averaged over the batch. Exported encoder: the merged representation z_t.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from mmds.pretrain.deepmdp import mlp
+
+
+@dataclass
+class DDMConfig:
+    lr: float = 1e-3
+    batch_size: int = 128
+    hidden: int = 256
+    w_mp: float = 1.0
+    w_tp: float = 1.0
+    w_orth: float = 1.0
+    w_fp: float = 1.0
+    w_r: float = 1.0
+
+
+class DDM(nn.Module):
+    batch_kind = "transition"
+
+    def __init__(self, encoder: nn.Module, cfg: DDMConfig, action_dim: int, **_):
+        super().__init__()
+        self.cfg, self.encoder = cfg, encoder
+        ks, f, h = encoder.streams, encoder.part_dim, cfg.hidden
+        d = len(ks)
+        self.F = nn.ModuleDict({_k(k): mlp((d - 1) * f, f, h) for k in ks})
+        self.G = nn.ModuleDict({_k(k): mlp((d - 1) * f + action_dim, f, h) for k in ks})
+        self.P = nn.ModuleDict({_k(k): mlp(f + action_dim, f, h) for k in ks})
+        self.R = mlp(d * f + action_dim, 1, h)
+
+    def trainable(self):
+        return list(self.parameters())
+
+    def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:
+        cfg, ks, a = self.cfg, self.encoder.streams, batch["action"]
+        zb, zh = self.encoder.parts(batch["obs"])
+        with torch.no_grad():
+            nb, nh = self.encoder.parts(batch["next_obs"])
+        others = {k: torch.cat([zb[j] for j in ks if j != k], dim=1) for k in ks}
+        l_mp = sum((self.F[_k(k)](others[k]) - zb[k]).norm(dim=1).mean() for k in ks)
+        l_tp = sum((self.G[_k(k)](torch.cat([others[k], a], 1)) - nb[k]).pow(2).sum(1).mean() for k in ks)
+        pairs = [(ks[i], ks[j]) for i in range(len(ks)) for j in range(i + 1, len(ks))]
+        l_orth = sum((zh[p] * zh[q]).sum(1).pow(2).mean() for p, q in pairs)
+        zt = {k: zb[k] + zh[k] for k in ks}  # Eq. 10
+        l_fp = sum((self.P[_k(k)](torch.cat([zt[k], a], 1)) - (nb[k] + nh[k])).pow(2).sum(1).mean() for k in ks)
+        z = torch.cat([zt[k] for k in ks], dim=1)
+        l_r = (self.R(torch.cat([z, a], 1)).squeeze(1) - batch["reward"]).abs().mean()
+        loss = cfg.w_mp * l_mp + cfg.w_tp * l_tp + cfg.w_orth * l_orth + cfg.w_fp * l_fp + cfg.w_r * l_r
+        return loss, {"loss": loss.item(), "mp": l_mp.item(), "tp": l_tp.item(), "orth": l_orth.item(),
+                      "fp": l_fp.item(), "r": l_r.item()}
+
+    def export_encoder(self) -> nn.Module:
+        return self.encoder
+
+
+def _k(key: str) -> str:
+    return key.replace(".", "__")
