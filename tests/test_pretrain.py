@@ -74,6 +74,9 @@ def test_loader_stacks_transitions_and_aligned_augmentation(data):
     assert b["action"].shape == (64, 1) and b["reward"].shape == (64,)
     ep = cache.arrays["episode_index"]
     assert all(ep[i] == ep[i + 1] for i in b["index"].numpy())  # transitions stay inside episodes
+    switched = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0, batch_size=256))
+    switched.set_kind("transition")  # as the trainer does for transition methods
+    assert all(ep[i] == ep[i + 1] for i in switched.sample()["index"].numpy())
     # o_t+1 is o_t shifted by one frame
     torch.testing.assert_close(b["next_obs"][RGB][:, :6], b["obs"][RGB][:, 3:])
     # frames before an episode's start repeat its first frame
@@ -372,3 +375,32 @@ def test_ddm_terms_train_exactly_their_parameters(data, tmp_path):
     enc = encoders.load(tmp_path / "ddm" / "encoder")
     x = {RGB: torch.rand(2, 3, 64, 64), DEPTH: torch.rand(2, 1, 64, 64)}
     assert enc(x).shape == (2, 100) and enc.mmds_config["arch"] == "dissected"
+
+
+def test_event_streams_become_voxel_grids_from_the_sidecar(tmp_path):
+    from mmds.datasets.sidecar import read_events, sidecar_path
+    from mmds.sensors.representations import voxel_grid
+
+    root = tmp_path / "ev"
+    collect(CollectConfig(out=str(root), episodes=2, max_steps=6, size=64, modalities=("rgb", "events", "state")))
+    cache = load_cache(root)
+    EV = "observation.events.fixed"
+    assert cache.event_keys == [EV]
+    loader = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0, event_bins=4))
+    assert loader.streams == [RGB, EV] and loader.channels(EV) == 4
+    ev, fi = read_events(sidecar_path(root, "fixed", 1))
+    t = np.asarray(cache.arrays["t_ns"]).ravel()
+    for f in (2, 5):  # frame f of episode 1 = global frame 6 + f
+        g = 6 + f
+        want = voxel_grid(ev[fi == f], 4, 64, 64, int(t[g - 1]), int(t[g]))
+        nz = want != 0
+        assert nz.any()
+        want = np.where(nz, (want - want[nz].mean()) / want[nz].std(), 0)  # E2VID normalisation
+        got = loader._event_grids(EV, np.array([g]))[0]
+        np.testing.assert_allclose(got, want, atol=1e-5)
+    b = loader.sample()
+    assert b["obs"][EV].shape == (256, 4, 64, 64) and torch.isfinite(b["obs"][EV]).all()
+    s = pretrain(PretrainConfig(method="ddm", data=str(root), encoder="conv4", steps=1, batch_size=8, frame_stack=1,
+                                out=str(tmp_path / "ddm_ev")))
+    enc = encoders.load(tmp_path / "ddm_ev" / "encoder")
+    assert s["steps"] == 1 and enc.mmds_config["normalisation"][EV]["bins"] == 5

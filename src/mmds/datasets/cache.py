@@ -78,8 +78,20 @@ class DecodedCache:
     def image_keys(self) -> list[str]:
         return list(self.meta["images"])
 
+    @property
+    def event_keys(self) -> list[str]:
+        """``observation.events.<cam>`` for every camera with raw events in the sidecar."""
+        return list(self.meta.get("events", {}))
+
+    def events(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """(events (E,) structured x, y, t_ns, p sorted by frame; offsets (N + 1,): frame i's events
+        are ``events[offsets[i]:offsets[i + 1]]``, those in (t_{i-1}, t_i])."""
+        name = _safe(key)
+        return (np.load(self.path / f"{name}.npy", mmap_mode="r"),
+                np.load(self.path / f"{name}.offsets.npy", mmap_mode="r"))
+
     def depth_params(self, key: str) -> dict | None:
-        return self.meta["images"][key].get("depth")
+        return self.meta["images"].get(key, {}).get("depth")
 
 
 def _safe(key: str) -> str:
@@ -117,8 +129,9 @@ def build_cache(root: str | Path, progress=None) -> Path:
                 continue
             images[key] = _decode_video_feature(root, info, key, ft, ep_rows, n, tmp, progress)
             columns.append(key)
+        events = _cache_events(root, ep_rows, n, tmp)
         meta = {"format": CACHE_FORMAT, "fingerprint": fp, "frames": n, "fps": info["fps"], "columns": columns,
-                "images": images, "episode_bounds": bounds,
+                "images": images, "events": events, "episode_bounds": bounds,
                 "features": {k: info["features"][k] for k in columns}}
         (tmp / "cache.json").write_text(json.dumps(meta, indent=1))
         for old in cache_dir(root).iterdir():
@@ -194,6 +207,38 @@ def _decode_video_feature(root: Path, info: dict, key: str, ft: dict, episodes: 
         if entry["depth"]["depth_max"] is None:
             entry["depth"] = _depth_params_from_info(vinfo)
     return entry
+
+
+def _cache_events(root: Path, episodes: list[dict], n: int, out: Path) -> dict:
+    """Raw events of every camera in the sidecar -> one frame-sorted array + per-frame offsets."""
+    from mmds.datasets.sidecar import read_events, sidecar_path
+    from mmds.sensors.events import EVENT_DTYPE
+
+    mm_path = root / "meta" / "mmds.json"
+    if not mm_path.is_file():
+        return {}
+    mm = json.loads(mm_path.read_text())
+    cams = {c["name"]: c for c in mm.get("spec", {}).get("cameras", [])}
+    names = sorted({c for e in mm.get("episodes", []) for c in e.get("event_cameras", [])})
+    entries = {}
+    for cam in names:
+        parts, frames = [], []
+        for e in episodes:
+            path = sidecar_path(root, cam, int(e["episode_index"]))
+            if not path.is_file():
+                raise MmdsError(f"{path} is missing: the event sidecar is incomplete (run `mmds validate`)")
+            ev, fi = read_events(path)
+            parts.append(ev)
+            frames.append(fi.astype(np.int64) + int(e["dataset_from_index"]))
+        ev = np.concatenate(parts) if parts else np.zeros(0, EVENT_DTYPE)
+        gf = np.concatenate(frames) if frames else np.zeros(0, np.int64)
+        order = np.argsort(gf, kind="stable")
+        key = f"observation.events.{cam}"
+        np.save(out / f"{_safe(key)}.npy", ev[order])
+        np.save(out / f"{_safe(key)}.offsets.npy", np.concatenate([[0], np.cumsum(np.bincount(gf, minlength=n))]))
+        entries[key] = {"camera": cam, "height": int(cams[cam]["height"]), "width": int(cams[cam]["width"]),
+                        "count": int(len(ev))}
+    return entries
 
 
 def _depth_params_from_info(vinfo: dict) -> dict:

@@ -48,6 +48,7 @@ class LoaderConfig:
     color_jitter: float = 0.0  # brightness / contrast strength (RGB only)
     modality_dropout: float = 0.0
     depth_clip: float | None = None  # metres
+    event_bins: int = 5  # voxel-grid bins per frame for event streams (DMR Eq. 8)
     seed: int = 0
     prefetch: int = 2
     device: str = "cpu"
@@ -62,21 +63,18 @@ class BatchLoader:
         if cfg.frame_stack < 1 or cfg.batch_size < 1:
             raise MmdsError("--frame-stack and --batch-size must be at least 1")
         self.cache, self.cfg = cache, cfg
-        keys = list(cfg.streams) if cfg.streams else cache.image_keys
-        missing = [k for k in keys if k not in cache.image_keys]
+        available = cache.image_keys + cache.event_keys
+        keys = list(cfg.streams) if cfg.streams else available
+        missing = [k for k in keys if k not in available]
         if missing:
-            raise MmdsError(f"the dataset has no image stream {missing[0]!r}: it has {', '.join(cache.image_keys)}")
+            raise MmdsError(f"the dataset has no image stream {missing[0]!r}: it has {', '.join(available)}")
+        self.event_keys = [k for k in keys if k in cache.event_keys]
         self.streams = keys
-        bounds = cache.episode_bounds if episodes is None else cache.episode_bounds[episodes]
-        starts = np.zeros(cache.n_frames, np.int64)
-        valid = []
-        for lo, hi in bounds:
-            starts[lo:hi] = lo
-            valid.append(np.arange(lo, hi - 1 if cfg.kind == "transition" else hi))
-        self.valid = np.concatenate(valid) if valid else np.zeros(0, np.int64)
-        if len(self.valid) == 0:
-            raise MmdsError("no frames to sample (episodes too short for transitions?)")
-        self.episode_start = starts
+        self.bounds = cache.episode_bounds if episodes is None else cache.episode_bounds[episodes]
+        self.episode_start = np.zeros(cache.n_frames, np.int64)
+        for lo, hi in self.bounds:
+            self.episode_start[lo:hi] = lo
+        self.set_kind(cfg.kind)
         self.rng = np.random.default_rng(cfg.seed)
         self.depth = {k: self._depth_scale(k) for k in keys if cache.depth_params(k) is not None}
         self.lowdim = [k for k in ("action", "next.reward", "next.done", "observation.state", "observation.physics",
@@ -85,13 +83,29 @@ class BatchLoader:
         self.waits = self.batches = 0
         self.wait_seconds = 0.0
 
+    def set_kind(self, kind: str) -> None:
+        """Sample observations (``obs``) or transitions (``transition``: frames with a successor in
+        their episode)."""
+        if kind not in KINDS:
+            raise MmdsError(f"unknown batch kind {kind!r}: choose obs or transition")
+        self.cfg.kind = kind
+        valid = [np.arange(lo, hi - 1 if kind == "transition" else hi) for lo, hi in self.bounds]
+        self.valid = np.concatenate(valid) if valid else np.zeros(0, np.int64)
+        if len(self.valid) == 0:
+            raise MmdsError("no frames to sample (episodes too short for transitions?)")
+
     # ---- shapes ---------------------------------------------------------------------------
     def channels(self, key: str) -> int:
-        return self.cache.meta["images"][key]["shape"][0] * self.cfg.frame_stack
+        per_frame = self.cfg.event_bins if key in self.event_keys else self.cache.meta["images"][key]["shape"][0]
+        return per_frame * self.cfg.frame_stack
 
     @property
     def image_size(self) -> tuple[int, int]:
-        return tuple(self.cache.meta["images"][self.streams[0]]["shape"][1:])
+        key = self.streams[0]
+        if key in self.event_keys:
+            e = self.cache.meta["events"][key]
+            return (e["height"], e["width"])
+        return tuple(self.cache.meta["images"][key]["shape"][1:])
 
     def _depth_scale(self, key: str) -> dict:
         p = dict(self.cache.depth_params(key))
@@ -131,11 +145,16 @@ class BatchLoader:
         drop = aug["drop"]
         B = len(idx)
         for j, key in enumerate(self.streams):
-            raw = np.asarray(self.cache.arrays[key][frames.ravel()])  # (B*W_, C, H, W), stored dtype
-            C = raw.shape[1]
-            raw = self._geometric(raw.reshape(B, W_ * C, *raw.shape[2:]), aug)  # before scaling: cheaper
-            x = self._normalise(key, raw)
-            if key not in self.depth and self.cfg.color_jitter > 0:
+            if key in self.event_keys:  # voxel grids built from the raw events, already normalised
+                grids = self._event_grids(key, frames.ravel())  # (B*W_, bins, H, W)
+                C = grids.shape[1]
+                x = torch.from_numpy(self._geometric(grids.reshape(B, W_ * C, *grids.shape[2:]), aug))
+            else:
+                raw = np.asarray(self.cache.arrays[key][frames.ravel()])  # (B*W_, C, H, W), stored dtype
+                C = raw.shape[1]
+                raw = self._geometric(raw.reshape(B, W_ * C, *raw.shape[2:]), aug)  # before scaling: cheaper
+                x = self._normalise(key, raw)
+            if key not in self.depth and key not in self.event_keys and self.cfg.color_jitter > 0:
                 x = self._jitter(x, aug, W_)
             if drop is not None:
                 x = x * (drop != j).float()[:, None, None, None]
@@ -162,6 +181,48 @@ class BatchLoader:
                                   shift=p["shift"], use_log=True, output_unit="m", output_tensor=True).reshape(x.shape)
         metres = torch.nan_to_num(metres.float(), nan=0.0, posinf=0.0, neginf=0.0)
         return metres.clamp_(0.0, p["clip"]).div_(p["clip"])
+
+    def _event_grids(self, key: str, frames: np.ndarray) -> np.ndarray:
+        """E2VID / DMR voxel grids (M, bins, H, W) of the events in each frame's interval
+        (t_{i-1}, t_i] (DMR Eq. 8, bilinear in time), then E2VID's normalisation: the non-zero
+        cells of each grid scaled to zero mean and unit standard deviation."""
+        ev, off = self.cache.events(key)
+        meta = self.cache.meta["events"][key]
+        H, W, nb = meta["height"], meta["width"], self.cfg.event_bins
+        t = np.asarray(self.cache.arrays["t_ns"]).reshape(-1).astype(np.int64)
+        period = self._frame_period(t)
+        t1 = t[frames]
+        first = frames == self.episode_start[frames]
+        t0 = np.where(first, t1 - period, t[np.maximum(frames - 1, 0)])
+        starts, counts = np.asarray(off[frames]), np.asarray(off[frames + 1]) - np.asarray(off[frames])
+        M, total = len(frames), int(counts.sum())
+        grid = np.zeros(M * nb * H * W, np.float64)
+        if total:
+            slot = np.repeat(np.arange(M), counts)
+            idx = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(starts, counts)
+            e = ev[idx]
+            span = np.maximum(t1 - t0, 1)[slot]
+            ts = np.clip((nb - 1) * (e["t_ns"] - t0[slot]) / span, 0.0, nb - 1)
+            lo = np.floor(ts).astype(np.int64)
+            w_hi = ts - lo
+            p = e["p"].astype(np.float64)
+            base = slot * (nb * H * W) + e["y"].astype(np.int64) * W + e["x"].astype(np.int64)
+            grid += np.bincount(base + lo * H * W, weights=p * (1 - w_hi), minlength=grid.size)
+            grid += np.bincount(base + np.minimum(lo + 1, nb - 1) * H * W, weights=p * w_hi, minlength=grid.size)
+        g = grid.reshape(M, -1)
+        nz = g != 0
+        n = np.maximum(nz.sum(1, keepdims=True), 1)
+        mean = g.sum(1, keepdims=True) / n
+        std = np.sqrt(((g - mean) ** 2 * nz).sum(1, keepdims=True) / n)
+        g = np.where(nz, (g - mean) / np.where(std > 0, std, 1.0), 0.0)
+        return g.reshape(M, nb, H, W).astype(np.float32)
+
+    def _frame_period(self, t: np.ndarray) -> int:
+        if not hasattr(self, "_period"):
+            d = np.diff(t)
+            d = d[d > 0]
+            self._period = int(np.median(d)) if len(d) else 1
+        return self._period
 
     def _draw_augmentation(self, n: int) -> dict:
         cfg, rng = self.cfg, self.rng

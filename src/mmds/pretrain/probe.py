@@ -24,8 +24,10 @@ def encode_all(encoder, cache, episodes: list[int], batch_size: int = 256) -> tu
     from mmds.datasets.loader import BatchLoader, LoaderConfig
 
     cfg = encoder.mmds_config
+    norm = cfg.get("normalisation") or {}
+    bins = [n["bins"] for n in norm.values() if n.get("kind") == "events"]
     lcfg = LoaderConfig(streams=tuple(cfg["streams"]), frame_stack=int(cfg.get("frame_stack", 1)), kind="obs",
-                        pad=0, batch_size=batch_size)
+                        pad=0, batch_size=batch_size, event_bins=bins[0] if bins else 5)
     loader = BatchLoader(cache, lcfg, episodes=episodes)
     for k in loader.depth:  # the encoder's own depth normalisation
         norm = (cfg.get("normalisation") or {}).get(k) or {}
@@ -65,7 +67,7 @@ def probe(encoder_path: str | Path, data: str | Path, holdout: float = 0.3, devi
 
     enc = encoders.load(encoder_path, device)
     cache = load_cache(data)
-    missing = [k for k in enc.mmds_config["streams"] if k not in cache.image_keys]
+    missing = [k for k in enc.mmds_config["streams"] if k not in cache.image_keys + cache.event_keys]
     if missing:
         raise MmdsError(f"the encoder reads {missing[0]!r}, which {data} does not have")
     n_ep = len(cache.episode_bounds)

@@ -154,7 +154,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                         seed=cfg.seed + 1000 * dist.rank, device=str(device))
     loader = BatchLoader(cache, lcfg)
     streams = {k: loader.channels(k) for k in loader.streams}
-    rgb = [k for k in loader.streams if k not in loader.depth]
+    rgb = [k for k in loader.streams if k not in loader.depth and k not in loader.event_keys]
     action_dim = int(np.prod(cache.arrays["action"].shape[1:])) if "action" in cache.arrays else 0
     method, mcfg = _build_method(cfg, streams, rgb, loader.image_size, action_dim, device)
     batch_size = getattr(mcfg, "batch_size", 256) if mcfg else 256
@@ -162,8 +162,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
         raise MmdsError(f"--batch-size {batch_size} does not split over {dist.world} processes")
     loader.cfg.batch_size = batch_size // dist.world  # per process; the global batch is batch_size
     dist.broadcast_parameters(method)
-    if hasattr(method, "batch_kind") and method.batch_kind != loader.cfg.kind:
-        loader.cfg.kind = method.batch_kind
+    loader.set_kind(getattr(method, "batch_kind", "obs"))
     updates_per_batch = getattr(mcfg, "updates_per_batch", 1) if mcfg else 1
     params = method.trainable() if hasattr(method, "trainable") else []
     opt = torch.optim.Adam(params, lr=mcfg.lr) if params else None
@@ -269,8 +268,15 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
 
 
 def _normalisation(loader) -> dict:
-    return {k: ({"kind": "depth", **loader.depth[k]} if k in loader.depth else {"kind": "rgb", "scale": 1 / 255})
-            for k in loader.streams}
+    def one(k):
+        if k in loader.depth:
+            return {"kind": "depth", **loader.depth[k]}
+        if k in loader.event_keys:
+            return {"kind": "events", "representation": "voxel", "bins": loader.cfg.event_bins,
+                    "normalisation": "e2vid"}
+        return {"kind": "rgb", "scale": 1 / 255}
+
+    return {k: one(k) for k in loader.streams}
 
 
 def _last_metrics(out: Path) -> dict:
