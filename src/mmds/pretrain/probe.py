@@ -2,7 +2,9 @@
 
 Features of every frame (the encoder's own streams, frame stack and normalisation, no
 augmentation) are regressed onto ``observation.physics`` (MuJoCo qpos, qvel) with ridge
-regression (closed form, features standardised on the training split, lambda = 1e-3 x features).
+regression (closed form, features standardised on the training split); the ridge strength is
+chosen per state dimension from a log grid by R^2 on the last quarter of the training episodes,
+then refitted on all training episodes.
 Episodes are split, not frames: the last ``holdout`` fraction of episodes is held out, and the
 report gives R^2 per state dimension on them (1 = perfect, 0 = no better than the held-out mean).
 """
@@ -45,6 +47,9 @@ def encode_all(encoder, cache, episodes: list[int], batch_size: int = 256) -> tu
     return np.concatenate(feats), np.asarray(cache.arrays["observation.physics"][frames], np.float64)
 
 
+LAMBDAS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)  # ridge strength, times the number of training frames
+
+
 def ridge_r2(x_tr, y_tr, x_te, y_te, lam: float = 1e-3) -> np.ndarray:
     """R^2 per target dimension of a ridge regression fitted on (x_tr, y_tr), scored on (x_te, y_te)."""
     mu, sd = x_tr.mean(0), x_tr.std(0) + 1e-8
@@ -77,12 +82,20 @@ def probe(encoder_path: str | Path, data: str | Path, holdout: float = 0.3, devi
     train, test = list(range(n_ep - n_test)), list(range(n_ep - n_test, n_ep))
     x_tr, y_tr = encode_all(enc, cache, train)
     x_te, y_te = encode_all(enc, cache, test)
-    r2 = ridge_r2(x_tr, y_tr, x_te, y_te)
+    n_val = max(1, len(train) // 4)
+    split = int(cache.episode_bounds[train[-n_val]][0] - cache.episode_bounds[train[0]][0]) if len(train) > 1 else 0
+    lams = np.array(LAMBDAS)
+    if split > 0:
+        val = np.stack([ridge_r2(x_tr[:split], y_tr[:split], x_tr[split:], y_tr[split:], lam) for lam in lams])
+        best = lams[val.argmax(0)]  # per state dimension
+    else:
+        best = np.full(y_tr.shape[1], 1e-3)
+    r2 = np.array([ridge_r2(x_tr, y_tr[:, [j]], x_te, y_te[:, [j]], lam)[0] for j, lam in enumerate(best)])
     names = _physics_names(cache)
     report = {"encoder": str(Path(encoder_path).resolve()), "data": str(Path(data).resolve()),
               "method": enc.mmds_config.get("method"), "train_episodes": len(train), "test_episodes": len(test),
               "r2": {n: round(float(v), 4) for n, v in zip(names, r2, strict=True)},
-              "r2_mean": round(float(np.mean(r2)), 4)}
+              "r2_mean": round(float(np.mean(r2)), 4), "ridge": {n: float(v) for n, v in zip(names, best, strict=True)}}
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text(json.dumps(report, indent=2))
