@@ -404,3 +404,14 @@ def test_event_streams_become_voxel_grids_from_the_sidecar(tmp_path):
                                 out=str(tmp_path / "ddm_ev")))
     enc = encoders.load(tmp_path / "ddm_ev" / "encoder")
     assert s["steps"] == 1 and enc.mmds_config["normalisation"][EV]["bins"] == 5
+
+
+def test_bf16_autocast_trains_with_fp32_weights(data, tmp_path):
+    s = pretrain(PretrainConfig(method="deepmdp", data=str(data), encoder="conv4", steps=2, batch_size=8,
+                                frame_stack=1, precision="bf16", out=str(tmp_path / "bf16"), log_every=1))
+    assert np.isfinite(s["final"]["loss"])
+    assert json.loads((tmp_path / "bf16" / "config.json").read_text())["precision"] == "bf16"
+    enc = encoders.load(tmp_path / "bf16" / "encoder")
+    assert all(p.dtype == torch.float32 for p in enc.parameters())
+    with pytest.raises(MmdsError, match="unknown --precision"):
+        pretrain(PretrainConfig(method="random", data=str(data), precision="fp8", out=str(tmp_path / "x")))

@@ -44,6 +44,7 @@ class PretrainConfig:
     checkpoint_every: int = 100
     log_every: int = 10
     no_attention: bool = False
+    precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), bf16 or fp32
     options: dict = field(default_factory=dict)  # method-specific (e.g. queue_size, momentum)
 
     def to_dict(self) -> dict:
@@ -119,6 +120,8 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
         raise choose("method", cfg.method, METHODS)
     if cfg.steps < 0:
         raise MmdsError("--steps must be at least 0")
+    if cfg.precision not in ("auto", "bf16", "fp32"):
+        raise MmdsError(f"unknown --precision {cfg.precision!r}: choose auto, bf16 or fp32")
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
     if out.exists() and any(out.iterdir()) and not cfg.resume:
@@ -171,10 +174,11 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     dist.barrier()  # every rank has checked the output folder before rank 0 writes into it
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
+    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and device.type == "cuda")
     resolved = {"config": cfg.to_dict(), "method_config": dataclasses.asdict(mcfg) if mcfg else {},
                 "loader": dataclasses.asdict(loader.cfg), "streams": streams, "image_size": list(loader.image_size),
                 "dataset_fingerprint": cache.meta["fingerprint"], "versions": versions(), "command": sys.argv,
-                "world_size": dist.world}
+                "world_size": dist.world, "precision": "bf16" if bf16 else "fp32"}
     if cfg.resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         if ck["config"]["method"] != cfg.method or ck["config"]["encoder"] != cfg.encoder:
@@ -215,7 +219,8 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                 if step >= cfg.steps:
                     break
                 tc = time.perf_counter()
-                loss, m = method.loss(batch, gen)
+                with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
+                    loss, m = method.loss(batch, gen)  # weights and optimiser state stay fp32
                 if not dist.all_finite(loss.item()):
                     raise MmdsError(f"loss became {loss.item()} at step {step}: training stopped, the last good "
                                     f"checkpoint is {ckpt_path if ckpt_path.exists() else 'not written yet'}; "
