@@ -9,7 +9,7 @@ episode). This writer keeps lerobot's own pieces where they are cheap and replac
   ``update_video_info``, ``save_episode``, ``finalize``): ``meta/`` is written by lerobot itself;
 * videos with PyAV in the caller's thread, with the codec options of lerobot's ``RGBEncoderConfig``
   / ``DepthEncoderConfig`` and lerobot's ``quantize_depth``: the same encoder settings and pixels as
-  lerobot's streaming encoder, bit-identical files. Encoding is single-threaded on purpose: a
+  lerobot's streaming encoder (usually bit-identical files). Encoding is single-threaded on purpose: a
   worker is one core (threads handing the GIL across cores measured slower here, and workers then
   scale with cores);
 * the data parquet with pyarrow straight from stacked numpy columns, in the Arrow schema of
@@ -19,7 +19,7 @@ episode). This writer keeps lerobot's own pieces where they are cheap and replac
   where it estimates them from histograms.
 
 ``tests/test_episode_writer.py`` checks that data, decoded videos, ``info.json`` and episode
-metadata equal what ``LeRobotDataset``'s own API writes for the same frames;
+metadata equal what ``LeRobotDataset``'s own API writes (videos decoded) for the same frames;
 ``benchmarks/bench_collect.py`` measures the collection speed it gives.
 """
 
