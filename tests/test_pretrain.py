@@ -167,6 +167,10 @@ def test_pretrain_outputs_and_exact_resume(data, tmp_path):
         torch.testing.assert_close(pa, pb, msg=n)
     with pytest.raises(MmdsError, match="not empty"):
         pretrain(PretrainConfig(out=str(tmp_path / "a"), steps=6, **kw))
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "notes.txt").write_text("x")
+    with pytest.raises(MmdsError, match="holds no checkpoint.pt"):
+        pretrain(PretrainConfig(out=str(tmp_path / "d"), steps=6, resume=True, **kw))
     with pytest.raises(MmdsError, match="unknown a2c option"):
         pretrain(PretrainConfig(out=str(tmp_path / "c"), steps=1, **dict(kw, options={"bogus": 1})))
 

@@ -58,8 +58,6 @@ class BatchLoader:
     """Samples batches from a :class:`DecodedCache` (iterate, or call :meth:`sample`)."""
 
     def __init__(self, cache: DecodedCache, cfg: LoaderConfig, episodes: list[int] | None = None):
-        if cfg.kind not in KINDS:
-            raise MmdsError(f"unknown batch kind {cfg.kind!r}: choose obs or transition")
         if cfg.frame_stack < 1 or cfg.batch_size < 1:
             raise MmdsError("--frame-stack and --batch-size must be at least 1")
         self.cache, self.cfg = cache, cfg
@@ -312,16 +310,4 @@ def _shift_edge(x: np.ndarray, sy: np.ndarray, sx: np.ndarray) -> np.ndarray:
             o[:, :r0] = o[:, r0:r0 + 1]
         if r1 < H:
             o[:, r1:] = o[:, r1 - 1:r1]
-    return out
-
-
-def _edge_pad(x: np.ndarray, p: int) -> np.ndarray:
-    """``np.pad(x, p, mode="edge")`` over the last two axes, ~5x faster for small images."""
-    B, C, H, W = x.shape
-    out = np.empty((B, C, H + 2 * p, W + 2 * p), x.dtype)
-    out[:, :, p:p + H, p:p + W] = x
-    out[:, :, :p, p:p + W] = x[:, :, :1]
-    out[:, :, p + H:, p:p + W] = x[:, :, -1:]
-    out[:, :, :, :p] = out[:, :, :, p:p + 1]
-    out[:, :, :, p + W:] = out[:, :, :, p + W - 1:p + W]
     return out

@@ -23,6 +23,11 @@ from mmds.errors import MmdsError, choose
 ENCODER_FORMAT = "mmds-encoder/1"
 
 
+def module_key(feature: str) -> str:
+    """A feature name as a ``ModuleDict`` key (which cannot contain dots)."""
+    return feature.replace(".", "__")
+
+
 def _conv4(streams, image_size, **kw):
     from mmds.encoders.conv4 import Conv4Encoder
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mmds.encoders import module_key
+
 
 class Conv4Trunk(nn.Module):
     def __init__(self, in_channels: int, image_size: tuple[int, int], feature_dim: int = 50, filters: int = 32):
@@ -39,15 +41,11 @@ class Conv4Encoder(nn.Module):
         if fuse:
             self.trunks = nn.ModuleDict({"fused": Conv4Trunk(sum(streams.values()), image_size, feature_dim)})
         else:
-            self.trunks = nn.ModuleDict({_mod_key(k): Conv4Trunk(c, image_size, feature_dim)
+            self.trunks = nn.ModuleDict({module_key(k): Conv4Trunk(c, image_size, feature_dim)
                                          for k, c in streams.items()})
         self.feature_dim = feature_dim * (1 if fuse else len(streams))
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         if self.fuse:
             return self.trunks["fused"](torch.cat([obs[k] for k in self.streams], dim=1))
-        return torch.cat([self.trunks[_mod_key(k)](obs[k]) for k in self.streams], dim=1)
-
-
-def _mod_key(key: str) -> str:
-    return key.replace(".", "__")  # ModuleDict keys cannot contain dots
+        return torch.cat([self.trunks[module_key(k)](obs[k]) for k in self.streams], dim=1)

@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mmds.encoders import module_key
+
 
 class DissectedEncoder(nn.Module):
     def __init__(self, streams: dict[str, int], image_size: tuple[int, int], trunk: str = "conv4",
@@ -24,10 +26,11 @@ class DissectedEncoder(nn.Module):
 
             raise MmdsError(f"DDM needs at least 2 modalities (image streams); got {list(streams)}")
         self.streams = list(streams)
-        self.trunks = nn.ModuleDict({_k(k): encoders.build(trunk, {k: c}, image_size) for k, c in streams.items()})
-        self.consistent = nn.ModuleDict({_k(k): nn.Linear(self.trunks[_k(k)].feature_dim, feature_dim)
+        self.trunks = nn.ModuleDict({module_key(k): encoders.build(trunk, {k: c}, image_size)
+                                     for k, c in streams.items()})
+        self.consistent = nn.ModuleDict({module_key(k): nn.Linear(self.trunks[module_key(k)].feature_dim, feature_dim)
                                          for k in streams})
-        self.inconsistent = nn.ModuleDict({_k(k): nn.Linear(self.trunks[_k(k)].feature_dim, feature_dim)
+        self.inconsistent = nn.ModuleDict({module_key(k): nn.Linear(self.trunks[module_key(k)].feature_dim, feature_dim)
                                            for k in streams})
         self.part_dim = feature_dim
         self.feature_dim = feature_dim * len(streams)
@@ -36,14 +39,10 @@ class DissectedEncoder(nn.Module):
         """({stream: z_bar (B, F)}, {stream: z_hat (B, F)})."""
         zb, zh = {}, {}
         for k in self.streams:
-            z = self.trunks[_k(k)]({k: obs[k]})
-            zb[k], zh[k] = self.consistent[_k(k)](z), self.inconsistent[_k(k)](z)
+            z = self.trunks[module_key(k)]({k: obs[k]})
+            zb[k], zh[k] = self.consistent[module_key(k)](z), self.inconsistent[module_key(k)](z)
         return zb, zh
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         zb, zh = self.parts(obs)
         return torch.cat([zb[k] + zh[k] for k in self.streams], dim=1)  # Eq. 10, concatenated
-
-
-def _k(key: str) -> str:
-    return key.replace(".", "__")

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from mmds.encoders import module_key
 from mmds.pretrain.deepmdp import mlp
 
 
@@ -45,9 +46,9 @@ class DDM(nn.Module):
         self.cfg, self.encoder = cfg, encoder
         ks, f, h = encoder.streams, encoder.part_dim, cfg.hidden
         d = len(ks)
-        self.F = nn.ModuleDict({_k(k): mlp((d - 1) * f, f, h) for k in ks})
-        self.G = nn.ModuleDict({_k(k): mlp((d - 1) * f + action_dim, f, h) for k in ks})
-        self.P = nn.ModuleDict({_k(k): mlp(f + action_dim, f, h) for k in ks})
+        self.F = nn.ModuleDict({module_key(k): mlp((d - 1) * f, f, h) for k in ks})
+        self.G = nn.ModuleDict({module_key(k): mlp((d - 1) * f + action_dim, f, h) for k in ks})
+        self.P = nn.ModuleDict({module_key(k): mlp(f + action_dim, f, h) for k in ks})
         self.R = mlp(d * f + action_dim, 1, h)
 
     def trainable(self):
@@ -59,12 +60,12 @@ class DDM(nn.Module):
         with torch.no_grad():
             nb, nh = self.encoder.parts(batch["next_obs"])
         others = {k: torch.cat([zb[j] for j in ks if j != k], dim=1) for k in ks}
-        l_mp = sum((self.F[_k(k)](others[k]) - zb[k]).norm(dim=1).mean() for k in ks)
-        l_tp = sum((self.G[_k(k)](torch.cat([others[k], a], 1)) - nb[k]).pow(2).sum(1).mean() for k in ks)
+        l_mp = sum((self.F[module_key(k)](others[k]) - zb[k]).norm(dim=1).mean() for k in ks)
+        l_tp = sum((self.G[module_key(k)](torch.cat([others[k], a], 1)) - nb[k]).pow(2).sum(1).mean() for k in ks)
         pairs = [(ks[i], ks[j]) for i in range(len(ks)) for j in range(i + 1, len(ks))]
         l_orth = sum((zh[p] * zh[q]).sum(1).pow(2).mean() for p, q in pairs)
         zt = {k: zb[k] + zh[k] for k in ks}  # Eq. 10
-        l_fp = sum((self.P[_k(k)](torch.cat([zt[k], a], 1)) - (nb[k] + nh[k])).pow(2).sum(1).mean() for k in ks)
+        l_fp = sum((self.P[module_key(k)](torch.cat([zt[k], a], 1)) - (nb[k] + nh[k])).pow(2).sum(1).mean() for k in ks)
         z = torch.cat([zt[k] for k in ks], dim=1)
         l_r = (self.R(torch.cat([z, a], 1)).squeeze(1) - batch["reward"]).abs().mean()
         loss = cfg.w_mp * l_mp + cfg.w_tp * l_tp + cfg.w_orth * l_orth + cfg.w_fp * l_fp + cfg.w_r * l_r
@@ -73,7 +74,3 @@ class DDM(nn.Module):
 
     def export_encoder(self) -> nn.Module:
         return self.encoder
-
-
-def _k(key: str) -> str:
-    return key.replace(".", "__")

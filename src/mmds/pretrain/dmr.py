@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from mmds.encoders import module_key
 from mmds.pretrain.ae import StreamDecoder
 from mmds.pretrain.augment import ema_update
 from mmds.pretrain.deepmdp import mlp
@@ -52,8 +53,8 @@ class DMR(nn.Module):
         self.cfg, self.streams = cfg, dict(streams)
         self.co = encoder  # Phi_c, built with fuse=True (early fusion of all streams)
         d = encoder.feature_dim
-        self.noise = nn.ModuleDict({_k(k): build({k: c}, d) for k, c in streams.items()})  # Phi_i
-        self.decoders = nn.ModuleDict({_k(k): StreamDecoder(d, c, image_size) for k, c in streams.items()})
+        self.noise = nn.ModuleDict({module_key(k): build({k: c}, d) for k, c in streams.items()})  # Phi_i
+        self.decoders = nn.ModuleDict({module_key(k): StreamDecoder(d, c, image_size) for k, c in streams.items()})
         self.transition = mlp(d + action_dim, d, cfg.hidden)
         self.reward = mlp(d + action_dim, 1, cfg.hidden)
         self.co_target = copy.deepcopy(self.co).requires_grad_(False)
@@ -65,13 +66,13 @@ class DMR(nn.Module):
     def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:
         cfg, obs = self.cfg, batch["obs"]
         z = self.co(obs)  # (B, d)
-        h = {k: self.noise[_k(k)]({k: obs[k]}) for k in self.streams}
-        l_d = sum((self.decoders[_k(k)](z + h[k]) - obs[k]).flatten(1).norm(dim=1).mean() for k in self.streams)
+        h = {k: self.noise[module_key(k)]({k: obs[k]}) for k in self.streams}
+        l_d = sum((self.decoders[module_key(k)](z + h[k]) - obs[k]).flatten(1).norm(dim=1).mean() for k in self.streams)
         za = torch.cat([z, batch["action"]], dim=1)
         with torch.no_grad():
             z_next = self.co_target(batch["next_obs"])
             z_tgt = self.co_target(obs)
-            h_tgt = [self.noise_target[_k(k)]({k: obs[k]}) for k in self.streams]
+            h_tgt = [self.noise_target[module_key(k)]({k: obs[k]}) for k in self.streams]
         l_p = (self.transition(za) - z_next).norm(dim=1).mean()
         l_r = (self.reward(za).squeeze(1) - batch["reward"]).abs().mean()
         pos = (z * z_tgt).sum(1) / cfg.tau  # log f(z_t, z~_t), (B,)
@@ -87,7 +88,3 @@ class DMR(nn.Module):
 
     def export_encoder(self) -> nn.Module:
         return self.co
-
-
-def _k(key: str) -> str:
-    return key.replace(".", "__")
