@@ -160,6 +160,13 @@ def test_pretrain_outputs_and_exact_resume(data, tmp_path):
     assert len((tmp_path / "a" / "metrics.jsonl").read_text().splitlines()) == 6
     cfg = json.loads((tmp_path / "a" / "config.json").read_text())
     assert cfg["config"]["steps"] == 6 and "torch" in cfg["versions"]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    board = EventAccumulator(str(tmp_path / "a" / "tensorboard"))
+    board.Reload()
+    rows = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [e.step for e in board.Scalars("a2c/loss")] == [r["step"] for r in rows]
+    np.testing.assert_allclose([e.value for e in board.Scalars("a2c/loss")], [r["loss"] for r in rows], rtol=1e-6)
     pretrain(PretrainConfig(out=str(tmp_path / "b"), steps=4, **kw))
     pretrain(PretrainConfig(out=str(tmp_path / "b"), steps=6, resume=True, **kw))
     a, b = encoders.load(tmp_path / "a" / "encoder"), encoders.load(tmp_path / "b" / "encoder")
@@ -419,3 +426,16 @@ def test_bf16_autocast_trains_with_fp32_weights(data, tmp_path):
     assert all(p.dtype == torch.float32 for p in enc.parameters())
     with pytest.raises(MmdsError, match="unknown --precision"):
         pretrain(PretrainConfig(method="random", data=str(data), precision="fp8", out=str(tmp_path / "x")))
+
+
+def test_compiled_loss_trains_like_eager(data, tmp_path):
+    """--compile captures the method's loss with torch.compile (aot_eager: graphs without a C compiler)."""
+    kw = dict(method="curl", data=str(data), encoder="conv4", steps=3, batch_size=8, frame_stack=1, log_every=1,
+              tensorboard=False)
+    eager = pretrain(PretrainConfig(out=str(tmp_path / "eager"), **kw))
+    comp = pretrain(PretrainConfig(out=str(tmp_path / "comp"), compile=True, compile_backend="aot_eager", **kw))
+    assert comp["steps"] == 3 and not (tmp_path / "comp" / "tensorboard").exists()
+    assert comp["final"]["loss"] == pytest.approx(eager["final"]["loss"], rel=1e-4)
+    a, b = encoders.load(tmp_path / "eager" / "encoder"), encoders.load(tmp_path / "comp" / "encoder")
+    for (n, pa), pb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=1e-4, atol=1e-5, msg=n)

@@ -286,6 +286,10 @@ def pretrain(
     checkpoint_every: Annotated[int, typer.Option("--checkpoint-every", help="Steps between checkpoints.")] = 100,
     precision: Annotated[str, typer.Option(help="auto (bf16 autocast on CUDA, fp32 on CPU), bf16 or fp32.")]
     = "auto",
+    compile_: Annotated[bool, typer.Option("--compile", help="torch.compile the method's loss.")] = False,
+    compile_backend: Annotated[str, typer.Option("--compile-backend", help="torch.compile backend (inductor; "
+                                                 "aot_eager needs no C compiler).")] = "inductor",
+    tensorboard: Annotated[bool, typer.Option(help="Also log metrics to DIR/tensorboard.")] = True,
     option: Annotated[list[str], typer.Option("--option", help="Method option key=value (repeatable), e.g. "
                                               "queue_size=4096, momentum=0.999, temperature=0.07.")] = [],  # noqa: B006
 ) -> None:
@@ -296,7 +300,8 @@ def pretrain(
     cfg = PretrainConfig(method=method, data=data, encoder=encoder, steps=steps, batch_size=batch_size or None,
                          lr=lr or None, frame_stack=frame_stack, streams=_csv(streams) or None, out=out_dir,
                          resume=resume, seed=seed, device=device, no_attention=no_attention,
-                         checkpoint_every=checkpoint_every, precision=precision, options=_options(option))
+                         checkpoint_every=checkpoint_every, precision=precision, compile=compile_,
+                         compile_backend=compile_backend, tensorboard=tensorboard, options=_options(option))
     with LazyBar(steps, "steps", f"pretraining {method}", console, rate=True) as advance:
         summary = run_pretrain(cfg, progress=advance)
     if "rank" in summary:  # a non-zero torchrun rank: rank 0 reports

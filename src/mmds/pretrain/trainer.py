@@ -1,7 +1,7 @@
 """The trainer shared by every pretraining method: data, optimiser, checkpoints, logs, export.
 
 ``DIR`` (``--out``) receives ``config.json`` (resolved options, versions, command line),
-``metrics.jsonl`` (one line per logged step), ``checkpoint.pt`` (model, optimiser, step, every RNG
+``metrics.jsonl`` (one line per logged step; the same scalars in ``tensorboard/``), ``checkpoint.pt`` (model, optimiser, step, every RNG
 and the loader's position; written to a temporary file and renamed, so the last good one always
 survives kill -9 or a NaN), ``loss.png`` and ``encoder/`` (the exported encoder) at the end, and
 ``summary.json``. A method is a module with ``batch_kind``, ``trainable()``,
@@ -45,6 +45,9 @@ class PretrainConfig:
     log_every: int = 10
     no_attention: bool = False
     precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), bf16 or fp32
+    compile: bool = False  # torch.compile the method's loss (forward + backward graphs)
+    compile_backend: str = "inductor"  # any torch.compile backend (aot_eager: no C compiler needed)
+    tensorboard: bool = True  # also log metrics to DIR/tensorboard
     options: dict = field(default_factory=dict)  # method-specific (e.g. queue_size, momentum)
 
     def to_dict(self) -> dict:
@@ -208,7 +211,11 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                     "loader_rng": data_position, "ranks": ranks, "config": cfg.to_dict()}, tmp)
         tmp.replace(ckpt_path)
 
+    loss_fn = method.loss
+    if cfg.compile:  # graph breaks (e.g. on the sampling generator) fall back to eager for those parts
+        loss_fn = torch.compile(method.loss, backend=cfg.compile_backend)
     t0, compute = time.perf_counter(), 0.0
+    board = _tensorboard(out) if dist.main and cfg.tensorboard else None
     batches = iter(loader) if opt is not None and step < cfg.steps else None  # prefetching thread
     metrics_file = open(out / "metrics.jsonl", "a") if dist.main else None  # noqa: SIM115 - closed below
     try:
@@ -220,7 +227,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                     break
                 tc = time.perf_counter()
                 with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
-                    loss, m = method.loss(batch, gen)  # weights and optimiser state stay fp32
+                    loss, m = loss_fn(batch, gen)  # weights and optimiser state stay fp32
                 if not dist.all_finite(loss.item()):
                     raise MmdsError(f"loss became {loss.item()} at step {step}: training stopped, the last good "
                                     f"checkpoint is {ckpt_path if ckpt_path.exists() else 'not written yet'}; "
@@ -237,6 +244,9 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                     metrics_file.write(json.dumps({"step": step, "time": round(time.perf_counter() - t0, 3), **m})
                                        + "\n")
                     metrics_file.flush()
+                    if board:
+                        for k, v in m.items():
+                            board.add_scalar(f"{cfg.method}/{k}", v, step)
                 if progress and dist.main:
                     progress(1)
             if dist.active and getattr(method, "_last_keys", None) is not None:
@@ -248,6 +258,8 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     finally:
         if metrics_file:
             metrics_file.close()
+        if board:
+            board.close()
     if opt is None:
         save_checkpoint()
     in_sync = dist.in_sync(method)
@@ -270,6 +282,12 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                "replicas_in_sync": in_sync}
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def _tensorboard(out: Path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(log_dir=str(out / "tensorboard"), flush_secs=30)
 
 
 def _normalisation(loader) -> dict:
