@@ -424,6 +424,9 @@ def test_bf16_autocast_trains_with_fp32_weights(data, tmp_path):
     assert json.loads((tmp_path / "bf16" / "config.json").read_text())["precision"] == "bf16"
     enc = encoders.load(tmp_path / "bf16" / "encoder")
     assert all(p.dtype == torch.float32 for p in enc.parameters())
+    s = pretrain(PretrainConfig(method="a2c", data=str(data), encoder="conv4", steps=2, batch_size=8, frame_stack=1,
+                                precision="bf16", out=str(tmp_path / "a2c16"), options={"queue_size": 16}))
+    assert s["steps"] == 2  # keys made under autocast go into the fp32 queue
     with pytest.raises(MmdsError, match="unknown --precision"):
         pretrain(PretrainConfig(method="random", data=str(data), precision="fp8", out=str(tmp_path / "x")))
 

@@ -18,6 +18,7 @@ Adam with learning rate 0.01, each batch used for ten updates. ``attention=False
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import torch
@@ -66,8 +67,7 @@ class A2C(nn.Module):
         B, _, H, W = any_x.shape
         dev = any_x.device
         scale = torch.empty(B).uniform_(*self.cfg.crop_scale, generator=gen)
-        log_r = torch.empty(B).uniform_(torch.log(torch.tensor(3 / 4)).item(), torch.log(torch.tensor(4 / 3)).item(),
-                                        generator=gen)
+        log_r = torch.empty(B).uniform_(math.log(3 / 4), math.log(4 / 3), generator=gen)
         ratio = torch.exp(log_r)
         sw = torch.sqrt(scale * ratio).clamp(max=1.0)  # crop width / image width
         sh = torch.sqrt(scale / ratio).clamp(max=1.0)
@@ -138,7 +138,7 @@ class A2C(nn.Module):
         n, K = len(k), len(self.queue)
         ptr = int(self.queue_ptr)
         idx = (torch.arange(n, device=k.device) + ptr) % K
-        self.queue[idx] = k
+        self.queue[idx] = k.to(self.queue.dtype)  # keys are bf16 under autocast; the queue stays fp32
         self.queue_ptr[0] = (ptr + n) % K
 
     def export_encoder(self) -> nn.Module:
