@@ -189,7 +189,8 @@ def test_random_baseline_and_probe(data, tmp_path):
                                 out=str(tmp_path / "r")))
     assert s["steps"] == 0
     report = probe(tmp_path / "r" / "encoder", data, out=tmp_path / "probe.json")
-    assert set(report["r2"]) == {"qpos[0]", "qpos[1]", "qvel[0]", "qvel[1]"}
+    # the pole's hinge angle as cos / sin (its qpos is unwound), the cart's slide position as it is
+    assert list(report["r2"]) == ["qpos slider", "cos hinge_1", "sin hinge_1", "qvel slider", "qvel hinge_1"]
     assert report["test_episodes"] == 1 and np.isfinite(report["r2_mean"])
     assert json.loads((tmp_path / "probe.json").read_text())["r2"] == report["r2"]
     rng = np.random.default_rng(0)  # R^2 of the ridge fit on a known linear map

@@ -348,6 +348,94 @@ def cache(root: Annotated[str, typer.Argument(help="Dataset folder.")]) -> None:
     out.print(f"cache {c.path}: {c.n_frames} frames, {len(c.image_keys)} image streams, {size / 2**20:.1f} MiB")
 
 
+def _frames(value: str) -> int:
+    """``100k`` / ``1.5M`` / ``20000`` -> frames."""
+    v = value.strip().lower().replace("_", "")
+    mult = {"k": 1_000, "m": 1_000_000}.get(v[-1:], 1)
+    try:
+        n = float(v[:-1] if mult > 1 else v) * mult
+    except ValueError:
+        raise MmdsError(f"--frames {value!r}: expected a number such as 100k, 500000 or 1M") from None
+    return int(n)
+
+
+@app.command(name="eval")
+def eval_(
+    encoder: Annotated[str, typer.Option(help="An exported encoder folder (e.g. runs/a2c/encoder), or scratch "
+                                         "(fresh conv4 trained by RL), random (frozen untrained conv4), state, "
+                                         "blind.")] = "scratch",
+    mode: Annotated[str, typer.Option(help="frozen (features cached in the replay buffer) or finetune (DrQ-style: "
+                                      "the critic trains the encoder).")] = "frozen",
+    algo: Annotated[str, typer.Option(help="sac or ppo.")] = "sac",
+    env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task>.")] = "dmc:cartpole-swingup",
+    modalities: Annotated[str, typer.Option(help="Image modalities for scratch / random (rgb,depth,events); an "
+                                            "exported encoder brings its own.")] = "rgb,depth",
+    cameras: Annotated[str, typer.Option(help="Cameras for scratch / random (default: the task's usual one).")]
+    = "",
+    size: Annotated[int, typer.Option(help="Image size for scratch / random.")] = 84,
+    condition: Annotated[str, typer.Option(help="Training condition (see `mmds envs`).")] = "normal",
+    eval_conditions: Annotated[str, typer.Option("--eval-conditions", help="Comma-separated evaluation "
+                                                 "conditions (held-out ones included).")] = "normal",
+    frames: Annotated[str, typer.Option(help="Environment frames per seed (action repeat included): 100k, 1M.")]
+    = "100k",
+    seeds: Annotated[int, typer.Option(help="Number of seeds.")] = 3,
+    seed: Annotated[int, typer.Option(help="First seed.")] = 0,
+    eval_every: Annotated[str, typer.Option("--eval-every", help="Frames between evaluations.")] = "10k",
+    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Deterministic episodes per evaluation "
+                                               "and condition.")] = 10,
+    action_repeat: Annotated[int, typer.Option("--action-repeat", help="0: the task's usual (cartpole 8).")] = 0,
+    parallel: Annotated[int, typer.Option(help="Seeds run in this many processes.")] = 1,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
+    checkpoint_every: Annotated[str, typer.Option("--checkpoint-every", help="Frames between checkpoints.")]
+    = "10k",
+    out_dir: Annotated[str, typer.Option("--out", help="Run folder (new, or with --resume).")] = "runs/eval",
+    resume: Annotated[bool, typer.Option("--resume", help="Continue every seed from its last checkpoint.")] = False,
+    option: Annotated[list[str], typer.Option("--option", help="Agent option key=value (repeatable), e.g. "
+                                              "batch_size=256, lr=1e-3, num_envs=8.")] = [],  # noqa: B006
+) -> None:
+    """Train SAC or PPO on an encoder's features online; evaluate on several conditions over seeds."""
+    from mmds.finetune import EvalConfig, evaluate
+
+    cfg = EvalConfig(encoder=encoder, mode=mode, algo=algo, env=env, modalities=_csv(modalities),
+                     cameras=_csv(cameras), size=size, condition=condition, eval_conditions=_csv(eval_conditions),
+                     frames=_frames(frames), seeds=seeds, seed=seed, eval_every=_frames(eval_every),
+                     eval_episodes=eval_episodes, action_repeat=action_repeat or None, parallel=parallel,
+                     device=device, checkpoint_every=_frames(checkpoint_every), out=out_dir, resume=resume,
+                     options=_options(option))
+    from mmds.finetune.runner import check
+
+    check(cfg)
+    with LazyBar(cfg.frames * seeds, "frames", f"{algo} on {encoder}", console, rate=True) as advance:
+        summary = evaluate(cfg, progress=advance)
+    for c, v in summary["final_return_mean"].items():
+        vals = summary["final_return"][c]
+        out.print(f"[bold green]final return[/] on {c}: {v:.1f} (seeds: {', '.join(f'{x:.1f}' for x in vals)})")
+    out.print(f"run:     {summary['run']}")
+    out.print(f"curves:  {summary['run']}/curves.png")
+    out.print(f"policy:  {summary['run']}/seed_{summary['seeds'][0]}/policy (mmds collect --policy)")
+
+
+@app.command()
+def report(
+    runs: Annotated[list[str], typer.Argument(help="Run folders of `mmds eval`.")],
+    out_dir: Annotated[str, typer.Option("--out", help="Report folder.")] = "runs/report",
+    reps: Annotated[int, typer.Option(help="Bootstrap resamples.")] = 2000,
+) -> None:
+    """Compare eval runs: final return mean ± std, IQM with 95% stratified-bootstrap CIs, all learning curves."""
+    from mmds.finetune.report import report as run_report
+
+    r = run_report(runs, out_dir, reps=reps)
+    table = Table(title="final return (last evaluation)")
+    for col in ("run", "condition", "seeds", "mean ± std", "IQM [95% CI]"):
+        table.add_column(col, justify="left" if col in ("run", "condition") else "right")
+    for row in r["rows"]:
+        table.add_row(row["run"], row["condition"], str(row["seeds"]), f"{row['mean']:.1f} ± {row['std']:.1f}",
+                      f"{row['iqm']:.1f} [{row['iqm_ci_low']:.1f}, {row['iqm_ci_high']:.1f}]")
+    out.print(table)
+    out.print(f"report: {r['out']} (report.md, report.csv, report.json)")
+    out.print(f"figure: {r['figure']}")
+
+
 def main() -> None:
     """Console-script entry point: user errors become one line and exit status 2."""
     try:

@@ -5,6 +5,9 @@ augmentation) are regressed onto ``observation.physics`` (MuJoCo qpos, qvel) wit
 regression (closed form, features standardised on the training split); the ridge strength is
 chosen per state dimension from a log grid by R^2 on the last quarter of the training episodes,
 then refitted on all training episodes.
+Angles of hinge joints are probed as (cos, sin): MuJoCo's hinge qpos is unwound (a pole that
+turned over twice reads 4π), which no linear map of an image can recover. Joint types and names
+come from the task's model (``meta/mmds.json``'s env); datasets without one are probed raw.
 Episodes are split, not frames: the last ``holdout`` fraction of episodes is held out, and the
 report gives R^2 per state dimension on them (1 = perfect, 0 = no better than the held-out mean).
 """
@@ -82,6 +85,8 @@ def probe(encoder_path: str | Path, data: str | Path, holdout: float = 0.3, devi
     train, test = list(range(n_ep - n_test)), list(range(n_ep - n_test, n_ep))
     x_tr, y_tr = encode_all(enc, cache, train)
     x_te, y_te = encode_all(enc, cache, test)
+    names, to_targets = _targets(cache, data)
+    y_tr, y_te = to_targets(y_tr), to_targets(y_te)
     n_val = max(1, len(train) // 4)
     split = int(cache.episode_bounds[train[-n_val]][0] - cache.episode_bounds[train[0]][0]) if len(train) > 1 else 0
     lams = np.array(LAMBDAS)
@@ -91,7 +96,6 @@ def probe(encoder_path: str | Path, data: str | Path, holdout: float = 0.3, devi
     else:
         best = np.full(y_tr.shape[1], 1e-3)
     r2 = np.array([ridge_r2(x_tr, y_tr[:, [j]], x_te, y_te[:, [j]], lam)[0] for j, lam in enumerate(best)])
-    names = _physics_names(cache)
     report = {"encoder": str(Path(encoder_path).resolve()), "data": str(Path(data).resolve()),
               "method": enc.mmds_config.get("method"), "train_episodes": len(train), "test_episodes": len(test),
               "r2": {n: round(float(v), 4) for n, v in zip(names, r2, strict=True)},
@@ -107,3 +111,41 @@ def _physics_names(cache) -> list[str]:
     names = ft.get("names")
     n = cache.arrays["observation.physics"].shape[1]
     return list(names) if names and len(names) == n else [f"physics[{i}]" for i in range(n)]
+
+
+def _targets(cache, data) -> tuple[list[str], callable]:
+    """(target names, physics (N, P) -> targets (N, T)): hinge angles as cos / sin, named by joint."""
+    from mmds.datasets.layout import read_mmds_json
+
+    names = _physics_names(cache)
+    env_id = ((read_mmds_json(Path(data)) or {}).get("config") or {}).get("env")
+    try:
+        from dm_control import suite
+
+        from mmds.envs.registry import parse_env_id
+
+        model = suite.load(*parse_env_id(env_id)).physics.model
+    except Exception:  # noqa: BLE001 - not an mmds dm_control dataset: probe the columns as they are
+        return names, lambda y: y
+    if model.nq + model.nv != len(names):
+        return names, lambda y: y
+    cols, out_names = [], []
+    hinge = {int(model.jnt_qposadr[j]): model.id2name(j, "joint") for j in range(model.njnt) if model.jnt_type[j] == 3}
+    joint_of_dof = {int(model.jnt_dofadr[j]): model.id2name(j, "joint") for j in range(model.njnt)}
+    joint_of_q = {int(model.jnt_qposadr[j]): model.id2name(j, "joint") for j in range(model.njnt)}
+    for i in range(model.nq):
+        if i in hinge:
+            cols += [("cos", i), ("sin", i)]
+            out_names += [f"cos {hinge[i]}", f"sin {hinge[i]}"]
+        else:
+            cols.append(("id", i))
+            out_names.append(f"qpos {joint_of_q.get(i, i)}")
+    for i in range(model.nv):
+        cols.append(("id", model.nq + i))
+        out_names.append(f"qvel {joint_of_dof.get(i, i)}")
+
+    def convert(y: np.ndarray) -> np.ndarray:
+        f = {"cos": np.cos, "sin": np.sin, "id": lambda v: v}
+        return np.stack([f[kind](y[:, i]) for kind, i in cols], axis=1)
+
+    return out_names, convert

@@ -211,8 +211,8 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                     "loader_rng": data_position, "ranks": ranks, "config": cfg.to_dict()}, tmp)
         tmp.replace(ckpt_path)
 
-    loss_fn = method.loss
-    if cfg.compile:  # graph breaks (e.g. on the sampling generator) fall back to eager for those parts
+    loss_fn = getattr(method, "loss", None)  # the random baseline has none
+    if cfg.compile and loss_fn is not None:  # graph breaks (e.g. on the sampling generator) fall back to eager for those parts
         loss_fn = torch.compile(method.loss, backend=cfg.compile_backend)
     t0, compute = time.perf_counter(), 0.0
     board = _tensorboard(out) if dist.main and cfg.tensorboard else None

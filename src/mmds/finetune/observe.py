@@ -1,0 +1,170 @@
+"""What the agent sees: encoder kinds, env observations -> stored frames -> encoder inputs.
+
+An :class:`ObservationPipe` turns one environment observation (``images.<cam>`` (H, W, 3) uint8,
+``images.<cam>_depth`` (H, W) metres, ``events.<cam>`` (bins, H, W) voxel grids, ``state``) into
+one *stored frame* per stream (RGB ``uint8 (3, H, W)``; depth clipped and scaled to [0, 1] and
+events E2VID-normalised, both ``float16 (C, H, W)``: the same inputs the pretraining loader
+builds) and stacks the last ``frame_stack`` frames into encoder inputs ``{feature: (B, S*C, H, W)}``
+float32. Feature names are the dataset's (``observation.images.fixed``), so exported encoders apply.
+
+Encoder kinds (``--encoder``): a folder (an exported encoder: its streams, frame stack and
+normalisation), ``scratch`` (a fresh conv4, trained by the RL loss: the DrQ baseline), ``random``
+(a frozen untrained conv4), ``state`` (proprioception only: the upper bound) and ``blind``
+(constant features: A2C's blind agent).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mmds.errors import MmdsError
+
+KINDS = ("scratch", "random", "state", "blind")
+BLIND_DIM = 50
+
+
+@dataclass
+class Source:
+    """The resolved ``--encoder``: which env streams to render and what to encode them with."""
+
+    kind: str  # path | scratch | random | state | blind
+    modalities: tuple[str, ...]  # env modalities (rgb, depth, events, state)
+    cameras: tuple[str, ...]
+    size: int
+    frame_stack: int
+    streams: dict[str, int]  # feature -> channels per frame (image kinds)
+    normalisation: dict  # feature -> {"kind": rgb|depth|events, ...}
+    encoder: torch.nn.Module | None = None
+    path: str | None = None
+
+    @property
+    def pixels(self) -> bool:
+        return bool(self.streams)
+
+
+def _norm_kind(feature: str) -> str:
+    if feature.endswith("_depth"):
+        return "depth"
+    return "events" if feature.startswith("observation.events.") else "rgb"
+
+
+def _env_key(feature: str) -> str:
+    return feature.removeprefix("observation.")
+
+
+def _camera(feature: str) -> str:
+    name = _env_key(feature).split(".", 1)[1]
+    return name.removesuffix("_depth")
+
+
+def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...], size: int, frame_stack: int,
+            depth_clip: float, seed: int) -> Source:
+    """``--encoder`` + the command's modalities -> a :class:`Source` (encoder built or loaded, on CPU)."""
+    from mmds import encoders
+
+    if encoder == "state":
+        return Source("state", ("state",), (), size, 1, {}, {})
+    if encoder == "blind":
+        return Source("blind", ("state",), (), size, 1, {}, {})
+    if encoder in ("scratch", "random"):
+        mods = tuple(m for m in modalities if m in ("rgb", "depth", "events")) or ("rgb",)
+        cams = cameras or ("fixed",)
+        streams, norm = {}, {}
+        for cam in cams:
+            for m in mods:
+                f = {"rgb": f"observation.images.{cam}", "depth": f"observation.images.{cam}_depth",
+                     "events": f"observation.events.{cam}"}[m]
+                streams[f] = {"rgb": 3, "depth": 1, "events": 5}[m]
+                norm[f] = {"kind": m if m != "events" else "events"} | ({"clip": depth_clip} if m == "depth" else {})
+        torch.manual_seed(seed)
+        enc = encoders.build("conv4", {f: c * frame_stack for f, c in streams.items()}, (size, size))
+        return Source(encoder, mods, cams, size, frame_stack, streams, norm, enc)
+    path = Path(encoder)
+    if not path.is_dir():
+        raise MmdsError(f"--encoder {encoder!r}: not an exported encoder folder nor one of "
+                        f"{', '.join(KINDS)} (pretrain one with `mmds pretrain`)")
+    enc = encoders.load(path)
+    cfg = enc.mmds_config
+    stack = int(cfg.get("frame_stack", 1))
+    streams = {f: int(c) // stack for f, c in cfg["streams"].items()}
+    norm = cfg.get("normalisation") or {f: {"kind": _norm_kind(f)} for f in streams}
+    mods = tuple(dict.fromkeys({"rgb": "rgb", "depth": "depth", "events": "events"}[n["kind"]] for n in norm.values()))
+    cams = tuple(dict.fromkeys(_camera(f) for f in streams))
+    h, w = cfg["image_size"]
+    if h != w:
+        raise MmdsError(f"{path}: {h}x{w} inputs; evaluation renders square images")
+    asked = tuple(m for m in modalities if m != "state")
+    if asked and set(asked) != set(mods):
+        raise MmdsError(f"--modalities {','.join(modalities)} does not match the encoder's streams "
+                        f"({', '.join(mods)}): leave --modalities out or pass {','.join(mods)}")
+    return Source("path", mods, cams, int(h), stack, streams, norm, enc, str(path.resolve()))
+
+
+class ObservationPipe:
+    """Per-stream frame stacks of one environment; ``reset(obs)`` then ``push(obs)`` each step."""
+
+    def __init__(self, source: Source):
+        self.source = source
+        self.stack = source.frame_stack
+        self.frames: dict[str, deque] = {f: deque(maxlen=self.stack) for f in source.streams}
+
+    def frame(self, obs: dict) -> dict[str, np.ndarray]:
+        """One stored frame per stream from an env observation."""
+        out = {}
+        for f, n in self.source.normalisation.items():
+            x = obs.get(_env_key(f))
+            if x is None:
+                raise MmdsError(f"the environment gives no {_env_key(f)!r} observation for stream {f}")
+            if n["kind"] == "rgb":
+                out[f] = np.ascontiguousarray(np.moveaxis(x, -1, 0))
+            elif n["kind"] == "depth":
+                clip = float(n.get("clip") or n.get("depth_max") or 1.0)
+                d = np.nan_to_num(np.asarray(x, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+                out[f] = (np.clip(d, 0.0, clip) / clip)[None].astype(np.float16)
+            else:
+                out[f] = e2vid(np.asarray(x, np.float32)).astype(np.float16)
+        return out
+
+    def reset(self, obs: dict) -> dict[str, np.ndarray]:
+        fr = self.frame(obs)
+        for f, x in fr.items():
+            self.frames[f].clear()
+            self.frames[f].extend([x] * self.stack)
+        return fr
+
+    def push(self, obs: dict) -> dict[str, np.ndarray]:
+        fr = self.frame(obs)
+        for f, x in fr.items():
+            self.frames[f].append(x)
+        return fr
+
+    def current(self) -> dict[str, np.ndarray]:
+        """The stacked frames ``{feature: (S, C, H, W)}`` in their stored dtype."""
+        return {f: np.stack(q) for f, q in self.frames.items()}
+
+
+def to_inputs(stacked: dict[str, np.ndarray | torch.Tensor], device) -> dict[str, torch.Tensor]:
+    """``{feature: (B, S, C, H, W)}`` stored frames -> encoder inputs ``(B, S*C, H, W)`` float32."""
+    out = {}
+    for f, x in stacked.items():
+        t = torch.as_tensor(x).to(device, non_blocking=True)
+        t = t.float().div_(255.0) if t.dtype == torch.uint8 else t.float()
+        out[f] = t.reshape(t.shape[0], -1, *t.shape[-2:])
+    return out
+
+
+def e2vid(grid: np.ndarray) -> np.ndarray:
+    """E2VID normalisation of one voxel grid: non-zero cells to zero mean and unit std."""
+    nz = grid != 0
+    if not nz.any():
+        return grid
+    v = grid[nz]
+    std = v.std()
+    out = np.zeros_like(grid)
+    out[nz] = (v - v.mean()) / (std if std > 0 else 1.0)
+    return out

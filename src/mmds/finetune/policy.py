@@ -1,0 +1,117 @@
+"""Trained agents as ``mmds-policy/1`` checkpoints, so ``mmds collect --policy RUN/seed_0/policy``
+records medium / expert datasets with them.
+
+``policy/`` holds ``policy.json`` (class, algorithm, encoder kind, streams, frame stack, action
+bounds, agent config), ``actor.safetensors`` (SAC's actor or PPO's policy head) and, for pixel
+agents, ``encoder/`` (an exported encoder, fine-tuned weights included). The policy acts
+deterministically (tanh mean for SAC, the Gaussian mean clipped for PPO).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mmds.errors import MmdsError
+from mmds.policies import POLICY_FORMAT
+
+
+def export_policy(run, path: Path) -> Path:
+    """Write ``run``'s agent (a :class:`mmds.finetune.runner._Run`) to ``path``; policy.json last."""
+    from safetensors.torch import save_file
+
+    from mmds import encoders
+    from mmds.datasets.layout import write_json_atomic
+
+    path.mkdir(parents=True, exist_ok=True)
+    agent, src = run.agent, run.source
+    head = agent.actor if run.cfg.algo == "sac" else torch.nn.ModuleDict({"pi": agent.pi})
+    tensors = {k: v.detach().cpu().contiguous() for k, v in head.state_dict().items()}
+    if run.cfg.algo == "ppo":
+        tensors["log_std"] = agent.log_std.detach().cpu().contiguous()
+    save_file(tensors, str(path / "actor.safetensors"))
+    if src.encoder is not None:
+        enc = src.encoder
+        if not hasattr(enc, "mmds_config") or "frame_stack" not in enc.mmds_config:
+            extra = {"frame_stack": src.frame_stack, "normalisation": src.normalisation, "method": src.kind}
+        else:
+            extra = {k: v for k, v in enc.mmds_config.items()
+                     if k not in ("arch", "kwargs", "streams", "image_size", "format", "feature_dim")}
+        encoders.export(enc, path / "encoder", **extra)
+    write_json_atomic(path / "policy.json", {
+        "format": POLICY_FORMAT, "class": "mmds.finetune.policy:AgentPolicy", "algo": run.cfg.algo,
+        "kind": src.kind, "modalities": list(src.modalities), "cameras": list(src.cameras), "size": src.size,
+        "frame_stack": src.frame_stack, "streams": src.streams, "normalisation": src.normalisation,
+        "feature_dim": run.feat.dim if src.kind != "state" else run.state_dim, "action_dim": run.action_dim,
+        "env": run.cfg.env, "action_repeat": run.action_repeat, "agent": dataclasses.asdict(run.acfg),
+        "observation": ["state"] if src.kind == "state" else [f.removeprefix("observation.") for f in src.streams]})
+    return path
+
+
+class AgentPolicy:
+    """A trained SAC / PPO actor with its encoder and frame stack (the ``Policy`` protocol)."""
+
+    def __init__(self, cfg: dict, actor, encoder, action_space):
+        from mmds.finetune.observe import ObservationPipe, Source
+
+        self.cfg, self.actor, self.encoder = cfg, actor, encoder
+        self.low, self.high = action_space.low, action_space.high
+        self.source = Source(cfg["kind"], tuple(cfg["modalities"]), tuple(cfg["cameras"]), cfg["size"],
+                             cfg["frame_stack"], cfg["streams"], cfg["normalisation"], encoder)
+        self.pipe = ObservationPipe(self.source)
+        self._fresh = True
+
+    @classmethod
+    def load(cls, path: Path, config: dict, action_space) -> AgentPolicy:
+        from safetensors.torch import load_file
+
+        from mmds import encoders
+        from mmds.finetune.ppo import PPO, PPOConfig
+        from mmds.finetune.sac import Actor, SACConfig
+
+        if int(np.prod(action_space.shape)) != config["action_dim"]:
+            raise MmdsError(f"{path}: a policy for {config['action_dim']}-d actions ({config['env']}), this task has "
+                            f"{int(np.prod(action_space.shape))}")
+        encoder = encoders.load(path / "encoder") if (path / "encoder" / "encoder.json").is_file() else None
+        tensors = load_file(str(path / "actor.safetensors"))
+        if config["algo"] == "sac":
+            actor = Actor(config["feature_dim"], config["action_dim"], SACConfig(**config["agent"]))
+            actor.load_state_dict(tensors)
+        else:
+            ppo = PPO(config["feature_dim"], config["action_dim"], PPOConfig(**config["agent"]))
+            ppo.log_std.data.copy_(tensors.pop("log_std"))
+            torch.nn.ModuleDict({"pi": ppo.pi}).load_state_dict(tensors)
+            actor = ppo.pi
+        return cls(config, actor.eval(), encoder, action_space)
+
+    def reset(self, seed: int) -> None:
+        self._fresh = True
+
+    @torch.no_grad()
+    def act(self, obs: dict) -> np.ndarray:
+        from mmds.finetune.observe import BLIND_DIM, to_inputs
+
+        kind = self.cfg["kind"]
+        if kind == "state":
+            if "state" not in obs:
+                raise MmdsError("this policy acts on the proprioceptive state: record with --modalities ...,state")
+            h = torch.from_numpy(np.asarray(obs["state"], np.float32)[None])
+        elif kind == "blind":
+            h = torch.zeros(1, BLIND_DIM)
+        else:
+            try:
+                (self.pipe.reset if self._fresh else self.pipe.push)(obs)
+            except MmdsError as exc:
+                raise MmdsError(f"{exc}: record with --modalities {','.join(self.cfg['modalities'])} "
+                                f"--size {self.cfg['size']}") from None
+            h = self.encoder(to_inputs({k: v[None] for k, v in self.pipe.current().items()}, "cpu"))
+        self._fresh = False
+        if self.cfg["algo"] == "sac":
+            a = self.actor(h, deterministic=True)[0][0].numpy()
+        else:
+            a = self.actor(h)[0].numpy()
+        a = np.clip(a, -1, 1)
+        return (self.low + (a + 1) * 0.5 * (self.high - self.low)).astype(np.float32)

@@ -1,0 +1,241 @@
+"""Online evaluation: SAC / PPO learn, gradient routing into encoders, every encoder kind, resume,
+policies for `mmds collect`, report maths and errors."""
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from mmds import encoders
+from mmds.errors import MmdsError
+from mmds.finetune import EvalConfig, evaluate
+from mmds.finetune.report import iqm, stratified_bootstrap_ci
+
+RGB, DEPTH = "observation.images.fixed", "observation.images.fixed_depth"
+TINY_SAC = {"batch_size": 16, "hidden": 32, "seed_steps": 8}
+
+
+def mmds_cli(*args):
+    return subprocess.run([sys.executable, "-m", "mmds", *args], capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """A conv4 encoder exported as `mmds pretrain` does (RGB + depth, 3-frame stacks, 64x64)."""
+    path = tmp_path_factory.mktemp("enc") / "a2c" / "encoder"
+    torch.manual_seed(0)
+    enc = encoders.build("conv4", {RGB: 9, DEPTH: 3}, (64, 64))
+    encoders.export(enc, path, method="a2c", frame_stack=3,
+                    normalisation={RGB: {"kind": "rgb", "scale": 1 / 255}, DEPTH: {"kind": "depth", "clip": 4.0}})
+    return path
+
+
+def _tiny(tmp_path, name, **kw):
+    base = dict(env="dmc:cartpole-balance", frames=160, seeds=1, eval_every=80, eval_episodes=1, size=64,
+                out=str(tmp_path / name), options=dict(TINY_SAC))
+    return EvalConfig(**(base | kw))
+
+
+def _returns(run, cond="normal"):
+    rows = [json.loads(x) for x in (run / "seed_0" / "metrics.jsonl").read_text().splitlines()]
+    return [(r["frame"], r["return_mean"]) for r in rows if r["condition"] == cond]
+
+
+def test_sac_learns_cartpole_balance_from_state(tmp_path):
+    s = evaluate(EvalConfig(encoder="state", algo="sac", env="dmc:cartpole-balance", frames=16000, seeds=1,
+                            eval_every=8000, eval_episodes=2, out=str(tmp_path / "sac"),
+                            options={"batch_size": 128, "hidden": 256, "seed_steps": 250}))
+    curve = _returns(tmp_path / "sac")
+    assert [f for f, _ in curve] == [0, 8000, 16000]
+    assert curve[-1][1] > curve[0][1] + 200, curve  # measured: 287 -> 694
+    assert s["final_return"]["normal"][0] == curve[-1][1]
+    run = tmp_path / "sac" / "seed_0"
+    for name in ("metrics.csv", "train.jsonl", "curves.png", "policy/policy.json", "policy/actor.safetensors",
+                 "critic.safetensors", "summary.json", "checkpoint.pt"):
+        assert (run / name).is_file(), name
+    cfg = json.loads((tmp_path / "sac" / "config.json").read_text())
+    assert cfg["agent"]["batch_size"] == 128 and cfg["agent"]["critic_tau"] == 0.01 and "torch" in cfg["versions"]
+
+
+def test_ppo_learns_point_mass_from_state(tmp_path):
+    evaluate(EvalConfig(encoder="state", algo="ppo", env="dmc:point_mass-easy", frames=40000, seeds=1,
+                        eval_every=20000, eval_episodes=2, out=str(tmp_path / "ppo"),
+                        options={"num_envs": 4, "rollout_steps": 250, "minibatch_size": 100, "hidden": 64,
+                                 "lr": 1e-3}))
+    curve = _returns(tmp_path / "ppo")
+    assert curve[-1][1] > curve[0][1] + 100, curve
+
+
+def _snapshot(m):
+    return {k: v.detach().clone() for k, v in m.state_dict().items()}
+
+
+def _changed(before, m):
+    return {k for k, v in m.state_dict().items() if not torch.equal(before[k], v)}
+
+
+def test_sac_finetune_trains_the_encoder_through_the_critic_only():
+    from mmds.finetune.sac import SAC, SACConfig
+
+    torch.manual_seed(0)
+    enc = encoders.build("conv4", {RGB: 3}, (32, 32))
+    obs = {RGB: torch.rand(8, 3, 32, 32)}
+    batch = (obs, torch.rand(8, 1) * 2 - 1, torch.rand(8), torch.ones(8), {RGB: torch.rand(8, 3, 32, 32)})
+    gen = torch.Generator().manual_seed(0)
+    agent = SAC(enc.feature_dim, 1, SACConfig(hidden=16, actor_update_every=1), enc)
+    for g in agent.critic_opt.param_groups:  # only the actor (and alpha) may change anything
+        g["lr"] = 0.0
+    enc0, actor0 = _snapshot(agent.encoder), _snapshot(agent.actor)
+    agent.update(*batch, gen=gen)
+    assert _changed(enc0, agent.encoder) == set(), "the actor loss reached the encoder"
+    assert _changed(actor0, agent.actor)
+    agent2 = SAC(enc.feature_dim, 1, SACConfig(hidden=16, actor_update_every=1), enc)
+    for g in agent2.actor_opt.param_groups:
+        g["lr"] = 0.0
+    enc0 = _snapshot(agent2.encoder)
+    target0 = _snapshot(agent2.encoder_target)
+    agent2.update(*batch, gen=gen)
+    assert _changed(enc0, agent2.encoder) == set(enc0)  # every encoder tensor, through the critic
+    assert _changed(target0, agent2.encoder_target)  # by EMA
+    assert all(not p.requires_grad for p in agent2.encoder_target.parameters())
+
+
+def test_ppo_finetune_trains_the_encoder_through_the_value_loss_only():
+    from mmds.finetune.ppo import PPO, PPOConfig
+
+    torch.manual_seed(0)
+    enc = encoders.build("conv4", {RGB: 3}, (32, 32))
+    rng = np.random.default_rng(0)
+    obs = {RGB: torch.rand(16, 3, 32, 32)}
+    args = (obs, torch.randn(16, 2), torch.randn(16), torch.randn(16), torch.randn(16), rng)
+    agent = PPO(enc.feature_dim, 2, PPOConfig(hidden=16, epochs=1, minibatch_size=16, value_coef=0.0), enc)
+    enc0, pi0 = _snapshot(agent.encoder), _snapshot(agent.pi)
+    agent.update(*args)
+    assert _changed(enc0, agent.encoder) == set() and _changed(pi0, agent.pi)
+    agent = PPO(enc.feature_dim, 2, PPOConfig(hidden=16, epochs=1, minibatch_size=16), enc)
+    enc0 = _snapshot(agent.encoder)
+    agent.update(*args)
+    assert _changed(enc0, agent.encoder) == set(enc0)
+
+
+def test_gae_matches_hand_computation():
+    from mmds.finetune.ppo import PPO
+
+    r = np.array([[1.0], [2.0], [3.0]], np.float32)
+    v = np.array([[0.5], [1.0], [1.5]], np.float32)
+    nv = np.array([[1.0], [1.5], [9.0]], np.float32)  # episode ends (time limit) after step 1
+    disc = np.ones_like(r)
+    done = np.array([[0.0], [1.0], [0.0]], np.float32)
+    adv, ret = PPO.gae(r, disc, v, nv, done, gamma=0.9, lam=0.5)
+    d2 = 3 + 0.9 * 9.0 - 1.5
+    d1 = 2 + 0.9 * 1.5 - 1.0  # bootstraps from V(final obs), the trace is cut
+    d0 = 1 + 0.9 * 1.0 - 0.5
+    np.testing.assert_allclose(adv[:, 0], [d0 + 0.45 * d1, d1, d2], rtol=1e-6)
+    np.testing.assert_allclose(ret, adv + v)
+
+
+@pytest.mark.parametrize("kind", ["frozen", "finetune", "random", "scratch", "blind"])
+def test_every_encoder_kind_runs_and_exports_a_policy(kind, exported, tmp_path):
+    from mmds.datasets.collect import CollectConfig, collect
+
+    encoder = {"frozen": str(exported), "finetune": str(exported)}.get(kind, kind)
+    mode = "finetune" if kind in ("finetune", "scratch") else "frozen"
+    s = evaluate(_tiny(tmp_path, "run", encoder=encoder, mode=mode))
+    seed_dir = tmp_path / "run" / "seed_0"
+    assert [f for f, _ in _returns(tmp_path / "run")] == [0, 80, 160]
+    info = json.loads((seed_dir / "summary.json").read_text())
+    assert info["trained_encoder"] == (kind in ("finetune", "scratch")) and s["frames"] == 160
+    if kind in ("frozen", "finetune"):  # frozen changes no encoder weight; finetune changes them
+        before = encoders.load(exported).state_dict()
+        after = encoders.load(seed_dir / "policy" / "encoder").state_dict()
+        same = all(torch.equal(before[k], after[k]) for k in before)
+        assert same == (kind == "frozen")
+    collect(CollectConfig(out=str(tmp_path / "ds"), env="dmc:cartpole-balance", episodes=1, max_steps=5, size=64,
+                          modalities=("rgb", "depth", "state"), policy=str(seed_dir / "policy")))
+    assert (tmp_path / "ds" / "meta" / "info.json").is_file()
+
+
+def test_held_out_conditions_are_evaluated(tmp_path):
+    evaluate(_tiny(tmp_path, "cond", encoder="random", eval_conditions=("normal", "midnight"), frames=80))
+    assert {r for r in ("normal", "midnight") if _returns(tmp_path / "cond", r)} == {"normal", "midnight"}
+
+
+def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
+    kw = ["--encoder", "state", "--env", "dmc:cartpole-balance", "--frames", "4000", "--seeds", "1",
+          "--eval-every", "2000", "--eval-episodes", "1", "--checkpoint-every", "1000", "--device", "cpu",
+          "--option", "batch_size=32", "--option", "hidden=32", "--option", "seed_steps=50"]
+    straight = mmds_cli("eval", *kw, "--out", str(tmp_path / "a"))
+    assert straight.returncode == 0, straight.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "mmds", "eval", *kw, "--out", str(tmp_path / "b")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    ckpt = tmp_path / "b" / "seed_0" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert ckpt.exists() and not (tmp_path / "b" / "summary.json").exists()
+    again = mmds_cli("eval", *kw, "--out", str(tmp_path / "b"))
+    assert again.returncode == 0, again.stderr
+    assert _returns(tmp_path / "a") == _returns(tmp_path / "b")
+    a = (tmp_path / "a" / "seed_0" / "policy" / "actor.safetensors").read_bytes()
+    assert a == (tmp_path / "b" / "seed_0" / "policy" / "actor.safetensors").read_bytes()
+
+
+def test_iqm_and_stratified_bootstrap_against_hand_values():
+    assert iqm([1, 2, 3, 4, 5, 6, 7, 8]) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
+    assert iqm([10, 0, 100, 20]) == pytest.approx(15.0)  # middle two of 0, 10, 20, 100
+    assert stratified_bootstrap_ci([np.full(5, 7.0)]) == (7.0, 7.0)
+    x = np.array([0.0, 1.0, 5.0])
+    exact = sorted(iqm(x[list(c)]) for c in itertools.product(range(3), repeat=3))  # all 27 resamples
+    lo, hi = stratified_bootstrap_ci([x], reps=20000, seed=1)
+    assert lo == pytest.approx(np.percentile(exact, 2.5, method="inverted_cdf"), abs=0.05)
+    assert hi == pytest.approx(np.percentile(exact, 97.5, method="inverted_cdf"), abs=0.05)
+    # strata: each task keeps its own seed count; a task of constants contributes exactly itself
+    lo, hi = stratified_bootstrap_ci([np.array([1.0, 1.0]), np.array([3.0, 3.0])], reps=200)
+    assert (lo, hi) == (pytest.approx(2.0), pytest.approx(2.0))
+
+
+def test_report_of_two_runs(tmp_path):
+    for name, enc in (("blind", "blind"), ("random", "random")):
+        evaluate(_tiny(tmp_path, name, encoder=enc, frames=80, seeds=2, eval_every=80))
+    r = mmds_cli("report", str(tmp_path / "blind"), str(tmp_path / "random"), "--out", str(tmp_path / "rep"))
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert [row["run"] for row in rep["rows"]] == ["blind (sac)", "random (frozen, sac)"]
+    for row in rep["rows"]:
+        assert row["seeds"] == 2 and row["mean"] == pytest.approx(np.mean(row["scores"]))
+        assert row["iqm_ci_low"] <= row["iqm"] <= row["iqm_ci_high"]
+    assert (tmp_path / "rep" / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert "IQM" in (tmp_path / "rep" / "report.md").read_text()
+
+
+def test_eval_errors_are_one_line(tmp_path, exported):
+    cases = [
+        (["--algo", "td3"], "unknown algorithm"),
+        (["--encoder", "random", "--mode", "finetune"], "not trained: use --mode frozen"),
+        (["--encoder", "nowhere"], "not an exported encoder folder"),
+        (["--frames", "lots"], "--frames 'lots'"),
+        (["--seeds", "0"], "--seeds must be at least 1"),
+        (["--eval-conditions", "normal,moonlight"], "moonlight"),
+        (["--env", "dmc:cartpole-fly"], "cartpole-fly"),
+        (["--encoder", str(exported), "--modalities", "rgb"], "does not match the encoder's streams"),
+        (["--option", "bogus=1"], "unknown sac option"),
+    ]
+    for args, msg in cases:
+        r = mmds_cli("eval", *args, "--out", str(tmp_path / "x"))
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert not (tmp_path / "x").exists()
+    r = mmds_cli("report", str(tmp_path), "--out", str(tmp_path / "rep"))
+    assert r.returncode == 2 and "not a finished `mmds eval` run" in r.stderr
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("")
+    with pytest.raises(MmdsError, match="not empty"):
+        evaluate(_tiny(tmp_path, "full", encoder="blind"))
