@@ -27,9 +27,20 @@ def test_demo_records_every_stream(tmp_path):
 
     out = tmp_path / "demo"
     r = mmds_cli("demo", "--out", str(out), "--episodes", "2", "--max-steps", "6", "--size", "48",
-                 "--cameras", "fixed,lookatcart")
+                 "--cameras", "fixed,lookatcart", "--pretrain-steps", "2", "--eval-frames", "16", "--seeds", "1",
+                 "--eval-episodes", "1")
     assert r.returncode == 0, r.stderr
     assert f"dataset:       {out / 'dataset'}" in r.stdout and "contact sheet:" in r.stdout
+    # the pipeline: a2c pretrained on the first camera's RGB + depth, evaluated frozen vs scratch, reported
+    assert f"encoder:       {out / 'pretrain' / 'a2c' / 'encoder'}" in r.stdout
+    assert f"report:        {out / 'report' / 'report.md'}" in r.stdout
+    enc = json.loads((out / "pretrain" / "a2c" / "encoder" / "encoder.json").read_text())
+    assert list(enc["streams"]) == ["observation.images.fixed", "observation.images.fixed_depth"]
+    rows = json.loads((out / "report" / "report.json").read_text())["rows"]
+    assert [(x["run"], x["condition"]) for x in rows] == [
+        ("a2c (frozen, sac)", "normal"), ("a2c (frozen, sac)", "midnight"), ("scratch (sac)", "normal"),
+        ("scratch (sac)", "midnight")]
+    assert (out / "eval" / "scratch" / "seed_0" / "policy" / "policy.json").is_file()
     summary = json.loads((out / "demo.json").read_text())
     assert summary["episodes"] == 2 and summary["frames"] == 12 and summary["versions"]["mujoco"] == "4.0.1"
     meta = json.loads((out / "dataset" / "meta" / "mmds.json").read_text())
@@ -45,8 +56,9 @@ def test_demo_records_every_stream(tmp_path):
                                                                           "episode-000001.mcap"]
     assert (out / "dataset" / "events" / "lookatcart" / "episode-000001.parquet").is_file()
     # idempotent: running again replaces the earlier demo
-    assert mmds_cli("demo", "--out", str(out), "--episodes", "1", "--max-steps", "3", "--size", "32").returncode == 0
-    assert json.loads((out / "demo.json").read_text())["frames"] == 3
+    assert mmds_cli("demo", "--out", str(out), "--episodes", "1", "--max-steps", "3", "--size", "32",
+                    "--record-only").returncode == 0
+    assert json.loads((out / "demo.json").read_text())["frames"] == 3 and not (out / "report").exists()
     assert not (out / "dataset" / "mcap" / "episode-000001.mcap").exists()
 
 

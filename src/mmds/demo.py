@@ -1,11 +1,16 @@
-"""The built-in demo: record a short multi-modal cartpole episode set and show where it went.
+"""The built-in demo: the whole pipeline on small budgets, on a cartpole task.
 
-It is the real pipeline on small budgets: ``mmds collect`` (LeRobot v3 + ROS 2 MCAP + raw-event
-sidecar) followed by ``mmds view`` of episode 0. Output folder::
+``mmds collect`` (LeRobot v3 + ROS 2 MCAP + raw-event sidecar) of a random-policy episode set,
+``mmds view`` of episode 0, ``mmds pretrain a2c`` on its RGB + depth streams, ``mmds eval`` of
+that encoder frozen against ``scratch`` (SAC, on the training condition and a held-out one), and
+``mmds report``. Output folder::
 
     DIR/dataset/                 the dataset (see docs/datasets.md)
     DIR/episode-000000.png       contact sheet of every modality
     DIR/episode-000000.mp4       every modality side by side over the episode
+    DIR/pretrain/a2c/encoder/    the pretrained encoder (docs/pretrain.md)
+    DIR/eval/a2c-frozen/, DIR/eval/scratch/   evaluation runs (docs/eval.md)
+    DIR/report/                  report.md / .csv / .json and curves.png
     DIR/demo.json                summary, command line and versions (written last)
 
 Running it again replaces an earlier demo in the same folder.
@@ -16,14 +21,36 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import sys
+from contextlib import nullcontext
+from dataclasses import dataclass
 from pathlib import Path
 
 from mmds.errors import MmdsError
 
 
-def run_demo(cfg, progress=None) -> dict:
+@dataclass
+class PipelineBudget:
+    """The small budgets of the demo's training stages (``train=False``: record and view only)."""
+
+    train: bool = True
+    pretrain_steps: int = 200
+    pretrain_batch: int = 32
+    encoder: str = "conv4"
+    eval_frames: int = 2000
+    seeds: int = 2
+    eval_episodes: int = 2
+    held_out: str = "midnight"
+
+
+def _no_bar(label: str, total: int, unit: str):
+    return nullcontext(None)
+
+
+def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_bar) -> dict:
     """Collect episodes with ``cfg`` (a :class:`~mmds.datasets.collect.CollectConfig` whose ``out``
-    is the demo folder; the dataset goes to ``out/dataset``), view episode 0; returns the summary."""
+    is the demo folder; the dataset goes to ``out/dataset``), view episode 0, then (``budget.train``)
+    pretrain, evaluate and report; returns the summary. ``bars(label, total, unit)`` gives a
+    context manager yielding a progress callback for each training stage."""
     from mmds.datasets.collect import collect
     from mmds.datasets.layout import write_json_atomic
     from mmds.datasets.view import view
@@ -38,11 +65,45 @@ def run_demo(cfg, progress=None) -> dict:
         if not (out / "demo.json").is_file() and not (out / "dataset").is_dir():
             raise MmdsError(f"output folder {out} exists and is not an mmds demo: choose an empty or new --out")
         shutil.rmtree(out)
-    summary = collect(ccfg, progress)
+    with bars("recording", cfg.episodes * cfg.max_steps, "frames") as advance:
+        summary = collect(ccfg, advance or progress)
     shown = view(out / "dataset", episode=0, out=out)
     result = {"out": str(out.resolve()), "dataset": summary["out"], "episodes": summary["episodes"],
               "frames": summary["frames"], "bytes": summary["bytes"], "seconds": summary["seconds"],
               "contact_sheet": str(Path(shown["contact_sheet"]).resolve()),
               "video": str(Path(shown["video"]).resolve()), "command": sys.argv, "versions": versions()}
+    budget = budget or PipelineBudget()
+    image_mods = [m for m in ("rgb", "depth") if m in cfg.modalities]
+    if budget.train and image_mods:
+        result |= _train(cfg, out, budget, image_mods, bars)
     write_json_atomic(out / "demo.json", result)
     return result
+
+
+def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars) -> dict:
+    """pretrain a2c -> eval (a2c frozen, scratch) -> report."""
+    from mmds.envs import make_env
+    from mmds.finetune import EvalConfig, evaluate
+    from mmds.finetune.report import report
+    from mmds.pretrain import PretrainConfig, pretrain
+
+    cam = make_env(cfg.env, modalities=("state",), cameras=cfg.cameras).cameras[0].name
+    streams = tuple(f"observation.images.{cam}" + ("_depth" if m == "depth" else "") for m in image_mods)
+    with bars("pretraining a2c", budget.pretrain_steps, "steps") as advance:
+        pre = pretrain(PretrainConfig(method="a2c", data=str(out / "dataset"), encoder=budget.encoder,
+                                      steps=budget.pretrain_steps, batch_size=budget.pretrain_batch, streams=streams,
+                                      out=str(out / "pretrain" / "a2c"), seed=cfg.seed, tensorboard=False),
+                       progress=advance)
+    conds = tuple(dict.fromkeys((cfg.condition, budget.held_out)))
+    agent = {"batch_size": 32, "hidden": 256, "seed_steps": min(125, budget.eval_frames // 16 + 1)}
+    runs = {}
+    for name, encoder, mode in (("a2c-frozen", pre["encoder_path"], "frozen"), ("scratch", "scratch", "finetune")):
+        ecfg = EvalConfig(encoder=encoder, mode=mode, env=cfg.env, modalities=tuple(image_mods), cameras=(cam,),
+                          size=cfg.size, condition=cfg.condition, eval_conditions=conds, frames=budget.eval_frames,
+                          seeds=budget.seeds, seed=cfg.seed, eval_every=max(1, budget.eval_frames // 2),
+                          eval_episodes=budget.eval_episodes, out=str(out / "eval" / name), options=agent)
+        with bars(f"eval {name}", budget.eval_frames * budget.seeds, "frames") as advance:
+            runs[name] = evaluate(ecfg, progress=advance)
+    rep = report([out / "eval" / n for n in runs], out / "report")
+    return {"encoder": pre["encoder_path"], "pretrain": pre["out"], "eval_runs": [r["run"] for r in runs.values()],
+            "report": rep["table"], "report_figure": rep["figure"], "report_rows": rep["rows"]}

@@ -62,10 +62,21 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of the task, sensors and policy.")] = 0,
     profile: Annotated[str, typer.Option(help="Visual profile: fast or standard.")] = "fast",
     events: Annotated[str, typer.Option(help="Event-simulator preset.")] = "carla-default",
+    pretrain_steps: Annotated[int, typer.Option("--pretrain-steps", help="a2c pretraining steps.")] = 200,
+    eval_frames: Annotated[str, typer.Option("--eval-frames", help="SAC frames per seed and encoder.")] = "2000",
+    seeds: Annotated[int, typer.Option(help="Evaluation seeds.")] = 2,
+    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Episodes per evaluation.")] = 2,
+    record_only: Annotated[bool, typer.Option("--record-only", help="Only collect and view (no training).")]
+    = False,
 ) -> None:
-    """Record a short multi-modal episode set (random policy) with `collect`, then `view` it."""
+    """The pipeline on small budgets: collect, view, pretrain a2c, eval it frozen vs scratch, report."""
     from mmds.datasets.collect import CollectConfig
-    from mmds.demo import run_demo
+    from mmds.demo import PipelineBudget, run_demo
+
+    if min(pretrain_steps, seeds, eval_episodes, _frames(eval_frames)) < 1:
+        raise MmdsError("--pretrain-steps, --eval-frames, --eval-episodes and --seeds must be at least 1")
+    budget = PipelineBudget(train=not record_only, pretrain_steps=pretrain_steps, eval_frames=_frames(eval_frames),
+                            seeds=seeds, eval_episodes=eval_episodes)
 
     cfg = CollectConfig(
         out=out_dir,
@@ -80,14 +91,24 @@ def demo(
         profile=profile,
         events=events,
     )
-    with LazyBar(episodes * max_steps, "frames", "recording", console) as advance:
-        summary = run_demo(cfg, progress=advance)
+    def bars(label: str, total: int, unit: str):
+        return LazyBar(total, unit, label, console, rate=True)
+
+    summary = run_demo(cfg, budget=budget, bars=bars)
     mb = summary["bytes"] / 2**20
     out.print(f"[bold green]recorded[/] {summary['episodes']} episodes, {summary['frames']} frames, "
               f"{mb:.1f} MiB in {summary['seconds']:.1f} s (LeRobot v3 + ROS 2 MCAP)")
+    if "report_rows" in summary:
+        for row in summary["report_rows"]:
+            out.print(f"  {row['run']:24} {row['condition']:9} final return {row['mean']:7.1f} ± {row['std']:.1f} "
+                      f"(IQM {row['iqm']:.1f}, {row['seeds']} seeds)")
     out.print(f"dataset:       {summary['dataset']}")
     out.print(f"contact sheet: {summary['contact_sheet']}")
     out.print(f"video:         {summary['video']}")
+    if "encoder" in summary:
+        out.print(f"encoder:       {summary['encoder']}")
+        out.print(f"report:        {summary['report']}")
+        out.print(f"curves:        {summary['report_figure']}")
     out.print(f"next:          mmds info {summary['dataset']}")
 
 

@@ -36,12 +36,38 @@ class PPOConfig:
     hidden: int = 256
     trunk_dim: int = 50
     init_log_std: float = -0.5
+    normalize_reward: bool = True  # divide rewards by the running std of discounted returns
 
 
 def _head(feature_dim: int, cfg: PPOConfig, out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(feature_dim, cfg.trunk_dim), nn.LayerNorm(cfg.trunk_dim), nn.Tanh(),
                          nn.Linear(cfg.trunk_dim, cfg.hidden), nn.Tanh(), nn.Linear(cfg.hidden, cfg.hidden), nn.Tanh(),
                          nn.Linear(cfg.hidden, out))
+
+
+class RewardScaler(nn.Module):
+    """Rewards divided by the running std of the discounted return (as gym's ``NormalizeReward``),
+    so value targets stay near 1 whatever the task's reward scale. Its statistics are buffers
+    (checkpointed with the agent)."""
+
+    def __init__(self, num_envs: int, gamma: float):
+        super().__init__()
+        self.gamma = gamma
+        self.register_buffer("ret", torch.zeros(num_envs, dtype=torch.float64))
+        self.register_buffer("stats", torch.tensor([0.0, 0.0, 1e-4], dtype=torch.float64))  # mean, M2, count
+
+    def __call__(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        r = torch.from_numpy(reward.astype(np.float64))
+        self.ret.mul_(self.gamma).add_(r)
+        mean, m2, n = self.stats.tolist()
+        for x in self.ret.tolist():  # Welford
+            n += 1
+            d = x - mean
+            mean += d / n
+            m2 += d * (x - mean)
+        self.stats.copy_(torch.tensor([mean, m2, n], dtype=torch.float64))
+        self.ret.mul_(torch.from_numpy(1.0 - done.astype(np.float64)))
+        return (reward / np.sqrt(m2 / n + 1e-8)).astype(np.float32)
 
 
 class PPO(nn.Module):
@@ -52,6 +78,8 @@ class PPO(nn.Module):
         nn.init.orthogonal_(self.pi[-1].weight, 0.01)
         nn.init.zeros_(self.pi[-1].bias)
         self.log_std = nn.Parameter(torch.full((action_dim,), cfg.init_log_std))
+        self.scaler = RewardScaler(cfg.num_envs, cfg.discount) if cfg.normalize_reward else None
+        self.value_params = [*self.v.parameters(), *(encoder.parameters() if encoder is not None else [])]
         self.opt = torch.optim.Adam(self.parameters(), lr=cfg.lr, eps=1e-5)
         self.updates = 0
 
@@ -109,12 +137,16 @@ class PPO(nn.Module):
                 loss = pg + cfg.value_coef * v_loss - cfg.entropy_coef * ent
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.parameters(), cfg.max_grad_norm)
+                # clipped apart: the value loss (returns of hundreds) would otherwise dwarf the policy's gradient
+                nn.utils.clip_grad_norm_([*self.pi.parameters(), self.log_std], cfg.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.value_params, cfg.max_grad_norm)
                 self.opt.step()
-                stats.append((pg.item(), v_loss.item(), ent.item(), ((ratio - 1).abs() > cfg.clip).float().mean().item()))
+                clipped = ((ratio - 1).abs() > cfg.clip).float().mean()
+                stats.append((pg.item(), v_loss.item(), ent.item(), clipped.item()))
         self.updates += 1
         s = np.mean(stats, 0)
-        return {"policy_loss": float(s[0]), "value_loss": float(s[1]), "entropy": float(s[2]), "clip_fraction": float(s[3])}
+        return {"policy_loss": float(s[0]), "value_loss": float(s[1]), "entropy": float(s[2]),
+                "clip_fraction": float(s[3])}
 
     def optim_state(self) -> dict:
         return {"opt": self.opt.state_dict(), "updates": self.updates}

@@ -107,6 +107,9 @@ def evaluate(cfg: EvalConfig, progress=None) -> dict:
     from mmds.versions import versions
 
     check(cfg)
+    from mmds.perf import tune_malloc
+
+    tune_malloc()
     out = Path(cfg.out)
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise MmdsError(f"output folder {out} is not empty: add --resume to continue it, or choose a new --out")
@@ -133,6 +136,9 @@ def evaluate(cfg: EvalConfig, progress=None) -> dict:
 
 
 def _seed_worker(cfg_dict: dict, seed: int, folder: str, queue) -> dict:
+    from mmds.perf import tune_malloc
+
+    tune_malloc()
     cfg = EvalConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_dict.items()})
     return run_seed(cfg, seed, Path(folder), progress=queue.put)
 
@@ -304,7 +310,8 @@ class _Run:
                     if not done:
                         row = feat.observe(obs, False)
                 returns.append(ret)
-            self.log("metrics.jsonl", {"frame": label, "frame_actual": self.frame, "condition": cond, "return_mean": float(np.mean(returns)),
+            self.log("metrics.jsonl", {"frame": label, "frame_actual": self.frame, "condition": cond,
+                                       "return_mean": float(np.mean(returns)),
                                        "return_std": float(np.std(returns)), "episodes": len(returns),
                                        "time": round(time.perf_counter() - self.t0, 2)})
 
@@ -385,8 +392,9 @@ def _sac_loop(run: _Run) -> dict:
     cfg, acfg, feat = run.cfg, run.acfg, run.feat
     cols, stack = feat.columns(run.state_dim)
     total_steps = -(-cfg.frames // run.action_repeat)
-    replay = FrameReplay(cols, run.action_dim, capacity=min(acfg.replay_size, total_steps + 2 * (total_steps // 10) + 16),
-                         stack=stack)
+    # one frame per step plus each episode's first frame (episodes are >= 10 steps)
+    capacity = min(acfg.replay_size, total_steps + total_steps // 10 + 16)
+    replay = FrameReplay(cols, run.action_dim, capacity=capacity, stack=stack)
     step = 0
     if cfg.resume and run.ckpt.is_file():
         ck = run.load()
@@ -495,6 +503,8 @@ def _ppo_loop(run: _Run) -> dict:
                     rows[i] = feats[i].observe(env.reset(seed=int(run.rng.integers(2**31)))[0], True)
                 else:
                     rows[i] = feats[i].observe(obs, False)
+            if run.agent.scaler is not None:
+                rew[t] = run.agent.scaler(rew[t], done_buf[t])
             run.frame += N * run.action_repeat
             if run.progress:
                 run.progress(N * run.action_repeat)
@@ -558,7 +568,7 @@ def plot_curves(runs: list[Path], png: Path, labels: list[str] | None = None) ->
                 continue
             frames, mean, std = cv[cond]
             name = labels[i] if labels else runs[i].name
-            ax.plot(frames, mean, label=name)
+            ax.plot(frames, mean, label=name, marker="o" if len(frames) <= 25 else None, markersize=3)
             ax.fill_between(frames, mean - std, mean + std, alpha=0.2)
         ax.set_title(f"condition: {cond}")
         ax.set_xlabel("environment frames")

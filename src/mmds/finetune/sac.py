@@ -5,8 +5,9 @@ encoder's features (conv4 50-d per stream, sagan 512-d, state) enter at the same
 with target networks, tanh-squashed Gaussian policy, automatic entropy temperature (target
 entropy -|A|). ``encoder`` is ``None`` when features are given (frozen encoders, state, blind:
 features are cached in the replay buffer), or the module fine-tuned DrQ-style: random shift
-(pad 4) on o_t and o_t+1, the critic's gradient trains it, the actor sees detached features, and
-a target copy follows it with ``encoder_tau``. Defaults: DrQ (Kostrikov et al. 2020) Table 1.
+(pad 4) on o_t and o_t+1, the critic's gradient trains it, the actor sees detached features; as
+in DrQ-v2 the target critic reads the online encoder's features of o_t+1 (no target encoder: one
+encoder pass fewer per update). Defaults: DrQ (Kostrikov et al. 2020) Table 1.
 
 Losses (DrQ Eq. 2-3 with K = M = 1):
   y        = r + γ d (min_j Q'_j(h'_t+1, a') - α log π(a' | h_t+1)),   a' ~ π(h_t+1)
@@ -37,7 +38,6 @@ class SACConfig:
     discount: float = 0.99
     init_temperature: float = 0.1
     critic_tau: float = 0.01
-    encoder_tau: float = 0.05
     actor_update_every: int = 2
     target_update_every: int = 2
     log_std_min: float = -10.0
@@ -97,11 +97,10 @@ class SAC(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = encoder
-        self.encoder_target = copy.deepcopy(encoder) if encoder is not None else None
         self.actor = Actor(feature_dim, action_dim, cfg)
         self.critic = Critic(feature_dim, action_dim, cfg)
         self.critic_target = copy.deepcopy(self.critic)
-        for p in [*self.critic_target.parameters(), *(self.encoder_target.parameters() if encoder else [])]:
+        for p in self.critic_target.parameters():
             p.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)))
         self.target_entropy = -float(action_dim)
@@ -111,10 +110,8 @@ class SAC(nn.Module):
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, betas=(0.5, 0.999))
         self.updates = 0
 
-    def features(self, obs, target: bool = False) -> torch.Tensor:
-        if self.encoder is None:
-            return obs
-        return (self.encoder_target if target else self.encoder)(obs)
+    def features(self, obs) -> torch.Tensor:
+        return obs if self.encoder is None else self.encoder(obs)
 
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False, gen: torch.Generator | None = None) -> torch.Tensor:
@@ -129,7 +126,7 @@ class SAC(nn.Module):
         with torch.no_grad():
             h_next = self.features(next_obs)
             a_next, logp_next = self.actor(h_next, gen=gen)
-            q1_t, q2_t = self.critic_target(self.features(next_obs, target=True), a_next)
+            q1_t, q2_t = self.critic_target(h_next, a_next)
             y = reward + cfg.discount * discount * (torch.min(q1_t, q2_t) - alpha * logp_next)
         q1, q2 = self.critic(h, action)
         critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
@@ -152,8 +149,6 @@ class SAC(nn.Module):
             m |= {"actor_loss": actor_loss.item(), "alpha": alpha.item(), "entropy": -logp.mean().item()}
         if self.updates % cfg.target_update_every == 0:
             ema_update(self.critic_target, self.critic, cfg.critic_tau)
-            if self.encoder is not None:
-                ema_update(self.encoder_target, self.encoder, cfg.encoder_tau)
         self.updates += 1
         return m
 

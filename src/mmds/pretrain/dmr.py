@@ -23,6 +23,7 @@ import copy
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from mmds.encoders import module_key
@@ -42,6 +43,10 @@ class DMRConfig:
     w_transition: float = 1.0
     w_reward: float = 1.0
     w_contrastive: float = 1.0
+    # Eq. 13 as written uses raw dot products; with 50-d tanh features <z, z~> / 0.1 reaches
+    # hundreds and the term saturates at 0 (no gradient) within the first steps. normalize=True
+    # scores cosine similarities instead (MoCo / CURL practice); off by default (the paper's form).
+    normalize: bool = False
 
 
 class DMR(nn.Module):
@@ -75,6 +80,8 @@ class DMR(nn.Module):
             h_tgt = [self.noise_target[module_key(k)]({k: obs[k]}) for k in self.streams]
         l_p = (self.transition(za) - z_next).norm(dim=1).mean()
         l_r = (self.reward(za).squeeze(1) - batch["reward"]).abs().mean()
+        if cfg.normalize:
+            z, z_tgt, h_tgt = F.normalize(z, dim=1), F.normalize(z_tgt, dim=1), [F.normalize(x, dim=1) for x in h_tgt]
         pos = (z * z_tgt).sum(1) / cfg.tau  # log f(z_t, z~_t), (B,)
         neg = torch.cat([(z * ht).sum(1) / cfg.tau for ht in h_tgt])  # log f(z_k, h~^i_k), all i, k
         l_c = (torch.logsumexp(torch.cat([pos[:, None], neg[None].expand(len(pos), -1)], 1), dim=1) - pos).mean()

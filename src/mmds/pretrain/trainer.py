@@ -1,12 +1,12 @@
 """The trainer shared by every pretraining method: data, optimiser, checkpoints, logs, export.
 
 ``DIR`` (``--out``) receives ``config.json`` (resolved options, versions, command line),
-``metrics.jsonl`` (one line per logged step; the same scalars in ``tensorboard/``), ``checkpoint.pt`` (model, optimiser, step, every RNG
-and the loader's position; written to a temporary file and renamed, so the last good one always
-survives kill -9 or a NaN), ``loss.png`` and ``encoder/`` (the exported encoder) at the end, and
-``summary.json``. A method is a module with ``batch_kind``, ``trainable()``,
-``loss(batch, generator) -> (loss, metrics)``, optional ``after_step()`` / ``after_batch()`` and
-``export_encoder()``.
+``metrics.jsonl`` (one line per logged step; the same scalars in ``tensorboard/``),
+``checkpoint.pt`` (model, optimiser, step, every RNG and the loader's position; written to a
+temporary file and renamed, so the last good one always survives kill -9 or a NaN), ``loss.png``
+and ``encoder/`` (the exported encoder) at the end, and ``summary.json``. A method is a module
+with ``batch_kind``, ``trainable()``, ``loss(batch, generator) -> (loss, metrics)``, optional
+``after_step()`` / ``after_batch()`` and ``export_encoder()``.
 """
 
 from __future__ import annotations
@@ -133,7 +133,10 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
         raise MmdsError(f"--resume: {out} holds no checkpoint.pt")
     if not cfg.data or not Path(cfg.data).is_dir():
         raise MmdsError(f"--data {cfg.data!r}: no such dataset folder")
+    from mmds.perf import tune_malloc
     from mmds.pretrain.distributed import init_distributed
+
+    tune_malloc()
 
     device = _device(cfg.device)
     dist = init_distributed(device)
@@ -212,7 +215,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
         tmp.replace(ckpt_path)
 
     loss_fn = getattr(method, "loss", None)  # the random baseline has none
-    if cfg.compile and loss_fn is not None:  # graph breaks (e.g. on the sampling generator) fall back to eager for those parts
+    if cfg.compile and loss_fn is not None:  # graph breaks (e.g. on the generator) run those parts eagerly
         loss_fn = torch.compile(method.loss, backend=cfg.compile_backend)
     t0, compute = time.perf_counter(), 0.0
     board = _tensorboard(out) if dist.main and cfg.tensorboard else None
