@@ -163,6 +163,25 @@ def test_every_encoder_kind_runs_and_exports_a_policy(kind, exported, tmp_path):
     assert (tmp_path / "ds" / "meta" / "info.json").is_file()
 
 
+def test_finetune_with_the_pretraining_loss_kept_on(tmp_path):
+    from mmds.datasets.collect import CollectConfig, collect
+    from mmds.pretrain import PretrainConfig, pretrain
+
+    collect(CollectConfig(out=str(tmp_path / "ds"), env="dmc:cartpole-balance", episodes=2, max_steps=10, size=64,
+                          modalities=("rgb", "depth", "state")))
+    pre = pretrain(PretrainConfig(method="a2c", data=str(tmp_path / "ds"), encoder="conv4", steps=2, batch_size=8,
+                                  out=str(tmp_path / "a2c"), options={"queue_size": 16}, tensorboard=False))
+    enc = pre["encoder_path"]
+    evaluate(_tiny(tmp_path, "aux", encoder=enc, mode="finetune", aux=True, frames=120, eval_every=120))
+    rows = [json.loads(x) for x in (tmp_path / "aux" / "seed_0" / "train.jsonl").read_text().splitlines()]
+    assert np.isfinite(rows[-1]["aux_loss"]) and rows[-1]["critic_loss"] > 0
+    before = encoders.load(enc).state_dict()
+    after = encoders.load(tmp_path / "aux" / "seed_0" / "policy" / "encoder").state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    with pytest.raises(MmdsError, match="--aux keeps a pretraining method's losses on"):
+        evaluate(_tiny(tmp_path, "aux2", encoder=enc, mode="frozen", aux=True))
+
+
 def test_held_out_conditions_are_evaluated(tmp_path):
     evaluate(_tiny(tmp_path, "cond", encoder="random", eval_conditions=("normal", "midnight"), frames=80))
     assert {r for r in ("normal", "midnight") if _returns(tmp_path / "cond", r)} == {"normal", "midnight"}

@@ -320,6 +320,10 @@ def test_torchrun_two_processes_gloo_stay_in_sync(data, tmp_path):
     with pytest.raises(MmdsError, match="written by 2 process"):
         pretrain(PretrainConfig(method="a2c", data=str(data), encoder="conv4", steps=6, batch_size=16, frame_stack=1,
                                 resume=True, out=str(out), options={"queue_size": 64, "updates_per_batch": 1}))
+    odd = [a if a != "16" else "15" for a in args[:-1]] + [str(tmp_path / "odd")]
+    r = subprocess.run([sys.executable, *odd], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "--batch-size 15 does not split over 2 processes" in r.stderr
+    assert not (tmp_path / "odd").exists()
 
 
 def test_dmr_terms_train_exactly_their_parameters(data, tmp_path):

@@ -411,6 +411,9 @@ def eval_(
     = "10k",
     out_dir: Annotated[str, typer.Option("--out", help="Run folder (new, or with --resume).")] = "runs/eval",
     resume: Annotated[bool, typer.Option("--resume", help="Continue every seed from its last checkpoint.")] = False,
+    aux: Annotated[bool, typer.Option("--aux", help="Finetune: keep the pretraining method's losses on (SAC).")]
+    = False,
+    aux_weight: Annotated[float, typer.Option("--aux-weight", help="Weight of the auxiliary losses.")] = 1.0,
     option: Annotated[list[str], typer.Option("--option", help="Agent option key=value (repeatable), e.g. "
                                               "batch_size=256, lr=1e-3, num_envs=8.")] = [],  # noqa: B006
 ) -> None:
@@ -422,7 +425,7 @@ def eval_(
                      frames=_frames(frames), seeds=seeds, seed=seed, eval_every=_frames(eval_every),
                      eval_episodes=eval_episodes, action_repeat=action_repeat or None, parallel=parallel,
                      device=device, checkpoint_every=_frames(checkpoint_every), out=out_dir, resume=resume,
-                     options=_options(option))
+                     aux=aux, aux_weight=aux_weight, options=_options(option))
     from mmds.finetune.runner import check
 
     check(cfg)

@@ -57,6 +57,8 @@ class EvalConfig:
     device: str = "auto"
     out: str = "runs/eval"
     resume: bool = False
+    aux: bool = False  # finetune: keep the pretraining method's losses on (SAC)
+    aux_weight: float = 1.0
     options: dict = field(default_factory=dict)  # agent options (SACConfig / PPOConfig fields)
 
     def to_dict(self) -> dict:
@@ -97,6 +99,9 @@ def check(cfg: EvalConfig) -> None:
     if not cfg.eval_conditions:
         raise MmdsError("--eval-conditions is empty: give at least one, e.g. normal")
     agent_config(cfg)
+    if cfg.aux and (cfg.mode != "finetune" or cfg.algo != "sac" or cfg.encoder in KINDS):
+        raise MmdsError("--aux keeps a pretraining method's losses on while fine-tuning: it needs --mode finetune, "
+                        "--algo sac and an --encoder exported by `mmds pretrain`")
     if cfg.encoder not in KINDS and not Path(cfg.encoder).is_dir():
         raise MmdsError(f"--encoder {cfg.encoder!r}: not an exported encoder folder nor one of {', '.join(KINDS)}")
 
@@ -220,6 +225,27 @@ class _Features:
         return torch.from_numpy(batch[f"{prefix}.h"]).to(self.device)
 
 
+def aux_method(source: Source, device):
+    """The pretraining method (losses, heads, queues) of an exported encoder, restored from the
+    checkpoint of the `mmds pretrain` run the encoder was exported from (``RUN/encoder`` ->
+    ``RUN/checkpoint.pt`` + ``RUN/config.json``)."""
+    from mmds.pretrain.trainer import PretrainConfig, _build_method
+
+    run = Path(source.path).parent
+    if not (run / "checkpoint.pt").is_file() or not (run / "config.json").is_file():
+        raise MmdsError(f"--aux: {run} holds no pretraining checkpoint.pt / config.json next to the encoder")
+    resolved = json.loads((run / "config.json").read_text())
+    pcfg = PretrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in resolved["config"].items()})
+    if pcfg.method == "random":
+        raise MmdsError("--aux: the random encoder has no pretraining loss to keep on")
+    rgb = [f for f, n in source.normalisation.items() if n["kind"] == "rgb"]
+    method, mcfg = _build_method(pcfg, resolved["streams"], rgb, tuple(resolved["image_size"]),
+                                 int(resolved["action_dim"]), device)
+    method.load_state_dict(torch.load(run / "checkpoint.pt", map_location=device, weights_only=False)["model"])
+    method.cfg = mcfg
+    return method
+
+
 def _make_env(cfg: EvalConfig, source: Source, condition: str, seed: int):
     from mmds.envs.dmc import DMCMultiModalEnv
 
@@ -245,6 +271,11 @@ class _Run:
         source = resolve(cfg.encoder, cfg.modalities, cfg.cameras, cfg.size, cfg.frame_stack,
                          depth_clip=self._depth_clip(cfg, seed), seed=seed)
         self.finetune = cfg.encoder == "scratch" or (cfg.mode == "finetune" and source.kind == "path")
+        self.aux = self.aux_opt = None
+        if cfg.aux:  # the method's own module is the agent's encoder: both losses train one set of weights
+            self.aux = aux_method(source, self.device)
+            source.encoder = self.aux.export_encoder()
+            self.aux_opt = torch.optim.Adam(self.aux.trainable(), lr=self.aux.cfg.lr)
         self.feat = _Features(source, self.finetune, self.device)
         self.source = source
         self.eval_envs = {c: _make_env(cfg, source, c, seed + EVAL_SEED_OFFSET) for c in cfg.eval_conditions}
@@ -290,6 +321,21 @@ class _Run:
         """[-1, 1] -> the action bounds."""
         lo, hi = self.action_space.low, self.action_space.high
         return (lo + (np.clip(a, -1, 1) + 1) * 0.5 * (hi - lo)).astype(np.float32)
+
+    def aux_update(self, b: dict) -> float:
+        """One step of the pretraining method's loss on the replay batch (un-augmented: the method
+        augments as it did in pretraining); it trains the encoder and the method's heads only."""
+        batch = {"obs": self.feat.batch_input(b, "obs"), "next_obs": self.feat.batch_input(b, "next"),
+                 "action": torch.from_numpy(b["action"]).to(self.device),
+                 "reward": torch.from_numpy(b["reward"]).to(self.device)}
+        loss, _ = self.aux.loss(batch, self.gen)
+        self.aux_opt.zero_grad(set_to_none=True)
+        (self.cfg.aux_weight * loss).backward()
+        self.aux_opt.step()
+        for hook in ("after_step", "after_batch"):
+            if hasattr(self.aux, hook):
+                getattr(self.aux, hook)()
+        return float(loss.item())
 
     # ---- evaluation -----------------------------------------------------------------------
     def evaluate(self, label: int) -> None:
@@ -398,6 +444,9 @@ def _sac_loop(run: _Run) -> dict:
     step = 0
     if cfg.resume and run.ckpt.is_file():
         ck = run.load()
+        if run.aux is not None:
+            run.aux.load_state_dict(ck["aux"])
+            run.aux_opt.load_state_dict(ck["aux_opt"])
         replay.load(run.folder / "replay", ck["replay_frames"], ck["replay_start"])
         step = ck["step"]
         if run.progress:
@@ -410,7 +459,8 @@ def _sac_loop(run: _Run) -> dict:
 
     def save():
         replay.save(run.folder / "replay")
-        run.save({"step": step, "replay_frames": replay.n, "replay_start": replay.n})  # next episode starts there
+        aux = {"aux": run.aux.state_dict(), "aux_opt": run.aux_opt.state_dict()} if run.aux is not None else {}
+        run.save({"step": step, "replay_frames": replay.n, "replay_start": replay.n, **aux})  # next episode: n
 
     while run.frame < cfg.frames:
         run.maybe_evaluate()
@@ -438,6 +488,8 @@ def _sac_loop(run: _Run) -> dict:
                                               torch.from_numpy(b["reward"]).to(run.device),
                                               torch.from_numpy(b["discount"]).to(run.device),
                                               feat.batch_input(b, "next"), gen=run.gen))
+                if run.aux is not None:
+                    stats[-1]["aux_loss"] = run.aux_update(b)
             if run.progress:
                 run.progress(run.action_repeat)
         run.episode += 1

@@ -184,7 +184,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     resolved = {"config": cfg.to_dict(), "method_config": dataclasses.asdict(mcfg) if mcfg else {},
                 "loader": dataclasses.asdict(loader.cfg), "streams": streams, "image_size": list(loader.image_size),
                 "dataset_fingerprint": cache.meta["fingerprint"], "versions": versions(), "command": sys.argv,
-                "world_size": dist.world, "precision": "bf16" if bf16 else "fp32"}
+                "world_size": dist.world, "precision": "bf16" if bf16 else "fp32", "action_dim": action_dim}
     if cfg.resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         if ck["config"]["method"] != cfg.method or ck["config"]["encoder"] != cfg.encoder:
