@@ -43,8 +43,8 @@ def _tiny(tmp_path, name, **kw):
     return EvalConfig(**(base | kw))
 
 
-def _returns(run, cond="normal"):
-    rows = [json.loads(x) for x in (run / "seed_0" / "metrics.jsonl").read_text().splitlines()]
+def _returns(run, cond="normal", seed=0):
+    rows = [json.loads(x) for x in (run / f"seed_{seed}" / "metrics.jsonl").read_text().splitlines()]
     return [(r["frame"], r["return_mean"]) for r in rows if r["condition"] == cond]
 
 
@@ -180,6 +180,13 @@ def test_finetune_with_the_pretraining_loss_kept_on(tmp_path):
     assert any(not torch.equal(before[k], after[k]) for k in before)
     with pytest.raises(MmdsError, match="--aux keeps a pretraining method's losses on"):
         evaluate(_tiny(tmp_path, "aux2", encoder=enc, mode="frozen", aux=True))
+
+
+def test_seeds_in_parallel_processes_match_sequential_ones(tmp_path):
+    s = evaluate(_tiny(tmp_path, "par", encoder="state", seeds=2, parallel=2, frames=80, eval_every=80))
+    assert s["seeds"] == [0, 1] and len(s["final_return"]["normal"]) == 2
+    evaluate(_tiny(tmp_path, "seq", encoder="state", seeds=1, seed=1, frames=80, eval_every=80))
+    assert _returns(tmp_path / "par", seed=1) == _returns(tmp_path / "seq", seed=1)
 
 
 def test_held_out_conditions_are_evaluated(tmp_path):

@@ -25,10 +25,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mmds.device import resolve_device
 from mmds.errors import MmdsError, choose
 from mmds.finetune.observe import BLIND_DIM, KINDS, ObservationPipe, Source, resolve, to_inputs
 
 ALGOS = ("sac", "ppo")
+#: DrQ's per-task SAC settings beyond action repeat (Kostrikov et al. 2020, Table 1): cheetah learns at 2e-4
+SAC_TASK_DEFAULTS = {"cheetah": {"lr": 2e-4}}
 MODES = ("frozen", "finetune")
 EVAL_SEED_OFFSET = 100_000
 
@@ -74,7 +77,8 @@ def agent_config(cfg: EvalConfig):
     bad = sorted(set(cfg.options) - known)
     if bad:
         raise MmdsError(f"unknown {cfg.algo} option {bad[0]!r}: choose from {', '.join(sorted(known))}")
-    return cls(**cfg.options)
+    per_task = SAC_TASK_DEFAULTS.get(cfg.env.removeprefix("dmc:").split("-")[0], {}) if cfg.algo == "sac" else {}
+    return cls(**(per_task | cfg.options))
 
 
 def check(cfg: EvalConfig) -> None:
@@ -254,20 +258,12 @@ def _make_env(cfg: EvalConfig, source: Source, condition: str, seed: int):
                             condition=condition, seed=seed, action_repeat=cfg.action_repeat, profile=cfg.profile)
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise MmdsError(f"--device {name}: no CUDA device here (use cpu or auto)")
-    return torch.device(name)
-
-
 class _Run:
     """State shared by the SAC and PPO loops of one seed: envs, features, agent, logs, checkpoints."""
 
     def __init__(self, cfg: EvalConfig, seed: int, folder: Path, progress):
         self.cfg, self.seed, self.folder, self.progress = cfg, seed, folder, progress
-        self.device = _device(cfg.device)
+        self.device = resolve_device(cfg.device)
         source = resolve(cfg.encoder, cfg.modalities, cfg.cameras, cfg.size, cfg.frame_stack,
                          depth_clip=self._depth_clip(cfg, seed), seed=seed)
         self.finetune = cfg.encoder == "scratch" or (cfg.mode == "finetune" and source.kind == "path")

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mmds.device import resolve_device
 from mmds.errors import MmdsError, choose
 from mmds.versions import versions
 
@@ -52,14 +53,6 @@ class PretrainConfig:
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise MmdsError(f"--device {name}: no CUDA device here (use cpu or auto)")
-    return torch.device(name)
 
 
 def _method_table() -> dict:
@@ -138,7 +131,7 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
 
     tune_malloc()
 
-    device = _device(cfg.device)
+    device = resolve_device(cfg.device)
     dist = init_distributed(device)
     device = dist.device(device)
     try:
