@@ -369,6 +369,52 @@ def cache(root: Annotated[str, typer.Argument(help="Dataset folder.")]) -> None:
     out.print(f"cache {c.path}: {c.n_frames} frames, {len(c.image_keys)} image streams, {size / 2**20:.1f} MiB")
 
 
+def _storage_options(pairs: list[str]) -> dict:
+    opts = _options(pairs)
+    if "endpoint_url" in opts:  # s3fs takes it inside client_kwargs
+        opts.setdefault("client_kwargs", {})["endpoint_url"] = opts.pop("endpoint_url")
+    return opts
+
+
+@app.command()
+def publish(
+    root: Annotated[str, typer.Argument(help="Dataset folder (from `mmds collect`).")],
+    url: Annotated[str, typer.Argument(help="Destination: a folder, s3://bucket/prefix, hf://datasets/owner/name "
+                                       "or another fsspec URL.")],
+    no_validate: Annotated[bool, typer.Option("--no-validate", help="Skip `mmds validate` (not recommended).")]
+    = False,
+    storage_option: Annotated[list[str], typer.Option("--storage-option", help="Backend option key=value "
+                                                      "(repeatable), e.g. endpoint_url=http://127.0.0.1:9000.")]
+    = [],  # noqa: B006
+) -> None:
+    """Validate a dataset and publish it: content-addressed objects, then a manifest (written last)."""
+    from mmds.datasets.publish import publish as run_publish
+
+    with LazyBar(None, "bytes", "publishing", console) as advance:
+        s = run_publish(root, url, check=not no_validate, storage_options=_storage_options(storage_option),
+                        progress=advance)
+    out.print(f"[bold green]published[/] {s['files']} files ({s['bytes'] / 2**20:.1f} MiB) to {s['url']}: uploaded "
+              f"{s['uploaded_files']} ({s['uploaded_bytes'] / 2**20:.1f} MiB) in {s['seconds']:.1f} s")
+    out.print(f"fingerprint: {s['fingerprint']}")
+
+
+@app.command()
+def pull(
+    url: Annotated[str, typer.Argument(help="Where a dataset was published.")],
+    root: Annotated[str, typer.Argument(help="New (or empty) folder to download into.")],
+    storage_option: Annotated[list[str], typer.Option("--storage-option", help="Backend option key=value.")]
+    = [],  # noqa: B006
+) -> None:
+    """Download a published dataset; every file's sha256 is checked before the folder appears."""
+    from mmds.datasets.publish import pull as run_pull
+
+    with LazyBar(None, "bytes", "pulling", console) as advance:
+        s = run_pull(url, root, storage_options=_storage_options(storage_option), progress=advance)
+    out.print(f"[bold green]pulled[/] {s['files']} files ({s['bytes'] / 2**20:.1f} MiB), all verified, in "
+              f"{s['seconds']:.1f} s")
+    out.print(f"dataset: {s['out']}")
+
+
 def _frames(value: str) -> int:
     """``100k`` / ``1.5M`` / ``20000`` -> frames."""
     v = value.strip().lower().replace("_", "")
