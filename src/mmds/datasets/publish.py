@@ -170,7 +170,7 @@ def _atomic_pipe(fs, rpath: str, data: bytes) -> None:
 
 
 def publish(src: str | Path, url: str, check: bool = True, storage_options: dict | None = None,
-            progress=None, workers: int = 8) -> dict:
+            progress=None, workers: int | None = None) -> dict:
     """Validate ``src``, upload the objects the store lacks, then the manifest. ``progress(bytes)``."""
     src = Path(src)
     if not (src / "meta" / "info.json").is_file():
@@ -207,7 +207,7 @@ def publish(src: str | Path, url: str, check: bool = True, storage_options: dict
             "bytes": man["bytes"], "fingerprint": man["fingerprint"], "seconds": round(time.perf_counter() - t0, 2)}
 
 
-def _upload(fs, src: Path, root: str, todo: dict[str, str], progress, workers: int) -> None:
+def _upload(fs, src: Path, root: str, todo: dict[str, str], progress, workers: int | None) -> None:
     if not todo:
         return
     if _is_local(fs):
@@ -218,9 +218,10 @@ def _upload(fs, src: Path, root: str, todo: dict[str, str], progress, workers: i
         return
     # object stores: one batched put (the backend runs the transfers concurrently); each PUT is atomic
     items = list(todo.items())
-    for lo in range(0, len(items), 64):
-        part = items[lo:lo + 64]
-        fs.put([str(src / rel) for _, rel in part], [_object(root, sha) for sha, _ in part], batch_size=workers)
+    for lo in range(0, len(items), 256):
+        part = items[lo:lo + 256]
+        kw = {"batch_size": workers} if workers else {}  # default: the backend's own concurrency
+        fs.put([str(src / rel) for _, rel in part], [_object(root, sha) for sha, _ in part], **kw)
         if progress:
             progress(sum((src / rel).stat().st_size for _, rel in part))
 
