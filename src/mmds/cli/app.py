@@ -415,6 +415,33 @@ def pull(
     out.print(f"dataset: {s['out']}")
 
 
+@app.command(name="import")
+def import_(
+    bags: Annotated[list[str], typer.Argument(help="ROS 1 .bag files, ROS 2 bag folders (sqlite3 / MCAP) or .mcap "
+                                              "files.")],
+    inspect: Annotated[bool, typer.Option("--inspect", help="Print topics, types, counts and rates; with --map, "
+                                          "write a starter map there.")] = False,
+    map_file: Annotated[str, typer.Option("--map", help="Map file (topic -> stream), YAML.")] = "",
+) -> None:
+    """Turn ROS bags into mmds datasets (so far: --inspect and the starter map)."""
+    from mmds.rosimport.inspect import inspect_bags, starter_map, write_map
+
+    if not inspect:
+        raise MmdsError("writing datasets from bags is not available yet (issue 6 is in progress): "
+                        "`mmds import --inspect BAG [--map MAP.yaml]` lists the topics and writes a starter map")
+    topics = inspect_bags(bags)
+    chosen = starter_map(topics)["streams"]
+    table = Table(title=f"{len(topics)} topics in {', '.join(bags)}")
+    for col in ("topic", "type", "messages", "rate (Hz)", "becomes"):
+        table.add_column(col, justify="right" if col in ("messages", "rate (Hz)") else "left")
+    for t in topics:
+        table.add_row(t.topic, t.msgtype, str(t.count), f"{t.rate_hz:.1f}",
+                      chosen[t.topic]["stream"] if t.topic in chosen else "[dim]-[/]")
+    out.print(table)
+    if map_file:
+        out.print(f"starter map: {write_map(topics, map_file)}")
+
+
 def _frames(value: str) -> int:
     """``100k`` / ``1.5M`` / ``20000`` -> frames."""
     v = value.strip().lower().replace("_", "")

@@ -1,0 +1,142 @@
+"""ROS messages -> NumPy values for one dataset frame, by message type.
+
+Images: ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8 -> RGB ``(H, W, 3) uint8``; mono16 ->
+``(H, W) uint16``; 16UC1 in millimetres and 32FC1 in metres -> depth ``(H, W) float32`` metres, 0 =
+invalid), ``sensor_msgs/CompressedImage`` (jpeg / png through Pillow, and ``compressedDepth``: the
+12-byte header then a 16-bit PNG, 16UC1 mm or 32FC1 inverse-quantised), ``sensor_msgs/CameraInfo``
+(intrinsics for the spec). Low-dimensional: JointState, Imu, Twist / TwistStamped, Odometry, tf.
+Every problem raises one line naming the topic.
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from mmds.errors import MmdsError
+
+IMAGE_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "16uc1", "32fc1")
+
+
+def stamp_ns(msg, fallback: int) -> int:
+    """The header stamp in ns, or the bag's receive time where the message has none (or zero)."""
+    h = getattr(msg, "header", None)
+    if h is None:
+        return fallback
+    t = int(h.stamp.sec) * 1_000_000_000 + int(h.stamp.nanosec)
+    return t if t > 0 else fallback
+
+
+def image(topic: str, msg) -> tuple[str, np.ndarray]:
+    """``sensor_msgs/Image`` -> (``rgb`` | ``depth`` | ``mono16``, array)."""
+    enc = str(msg.encoding).lower()
+    if enc not in IMAGE_ENCODINGS:
+        raise MmdsError(f"topic {topic}: image encoding {msg.encoding!r} is not supported "
+                        f"({', '.join(IMAGE_ENCODINGS)}); use --skip-unknown to leave it out")
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    ch, dtype = {"rgb8": (3, "u1"), "bgr8": (3, "u1"), "rgba8": (4, "u1"), "bgra8": (4, "u1"), "mono8": (1, "u1"),
+                 "mono16": (1, "u2"), "16uc1": (1, "u2"), "32fc1": (1, "f4")}[enc]
+    item = np.dtype(dtype).itemsize
+    data = np.frombuffer(bytes(msg.data), np.uint8)
+    if step < w * ch * item or data.size < h * step:
+        raise MmdsError(f"topic {topic}: a {w}x{h} {enc} image needs {h * max(step, w * ch * item)} bytes, the "
+                        f"message has {data.size} (truncated or inconsistent step)")
+    rows = data[: h * step].reshape(h, step)[:, : w * ch * item]
+    order = ">" if msg.is_bigendian else "<"
+    arr = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(order) if item > 1 else dtype).reshape(h, w, ch)
+    if enc in ("rgb8", "rgba8"):
+        return "rgb", np.ascontiguousarray(arr[..., :3])
+    if enc in ("bgr8", "bgra8"):
+        return "rgb", np.ascontiguousarray(arr[..., 2::-1])
+    if enc == "mono8":
+        return "rgb", np.repeat(arr, 3, axis=2)
+    if enc == "mono16":
+        return "mono16", arr[..., 0].astype(np.uint16)
+    return "depth", _depth_metres(arr[..., 0], enc)
+
+
+def _depth_metres(d: np.ndarray, enc: str) -> np.ndarray:
+    if enc == "16uc1":
+        return d.astype(np.float32) / 1000.0  # millimetres; 0 stays 0 (invalid)
+    out = d.astype(np.float32)
+    return np.where(np.isfinite(out) & (out > 0), out, 0.0).astype(np.float32)
+
+
+def compressed_image(topic: str, msg) -> tuple[str, np.ndarray]:
+    """``sensor_msgs/CompressedImage`` -> (``rgb`` | ``depth``, array)."""
+    fmt = str(msg.format).lower()
+    data = bytes(msg.data)
+    try:
+        if "compresseddepth" in fmt:
+            return "depth", _compressed_depth(fmt, data)
+        if not any(k in fmt for k in ("jpeg", "jpg", "png")):
+            raise MmdsError(f"topic {topic}: compressed format {msg.format!r} is not supported (jpeg, png, "
+                            "compressedDepth); use --skip-unknown to leave it out")
+        from PIL import Image
+
+        img = Image.open(io.BytesIO(data))
+        img.load()
+        return "rgb", np.asarray(img.convert("RGB"))
+    except MmdsError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - Pillow raises many kinds for a corrupt image
+        raise MmdsError(f"topic {topic}: cannot decode the {msg.format!r} image ({len(data)} bytes: "
+                        f"{type(exc).__name__})") from None
+
+
+def _compressed_depth(fmt: str, data: bytes) -> np.ndarray:
+    """image_transport's compressedDepth: int32 format, float32 depthQuantA, depthQuantB, then PNG."""
+    from PIL import Image
+
+    quant_a, quant_b = np.frombuffer(data[4:12], "<f4")
+    raw = np.asarray(Image.open(io.BytesIO(data[12:])), dtype=np.float64)
+    if "32fc1" in fmt:  # inverse-depth quantisation: d = A / (v - B), 0 invalid
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = np.where(raw > 0, quant_a / (raw - quant_b), 0.0)
+        return np.where(np.isfinite(out) & (out > 0), out, 0.0).astype(np.float32)
+    return (raw / 1000.0).astype(np.float32)
+
+
+def camera_info(msg) -> dict:
+    """``sensor_msgs/CameraInfo`` -> intrinsics (the spec's camera entry)."""
+    return {"width": int(msg.width), "height": int(msg.height), "K": np.asarray(msg.k, float).reshape(3, 3).tolist(),
+            "D": [float(x) for x in msg.d], "distortion_model": str(msg.distortion_model),
+            "R": np.asarray(msg.r, float).reshape(3, 3).tolist(), "P": np.asarray(msg.p, float).reshape(3, 4).tolist(),
+            "frame_id": str(msg.header.frame_id)}
+
+
+def _xyz(v) -> list[float]:
+    return [float(v.x), float(v.y), float(v.z)]
+
+
+def _xyzw(q) -> list[float]:
+    return [float(q.x), float(q.y), float(q.z), float(q.w)]
+
+
+def lowdim(msgtype: str, msg) -> tuple[np.ndarray, list[str]]:
+    """(values float64, names) of a low-dimensional message."""
+    short = msgtype.rsplit("/", 1)[-1]
+    if short == "JointState":
+        names = list(msg.name) or [f"joint{i}" for i in range(len(msg.position))]
+        vals = [*msg.position, *msg.velocity, *msg.effort]
+        labels = [f"{n}.position" for n in names[: len(msg.position)]] + \
+            [f"{n}.velocity" for n in names[: len(msg.velocity)]] + [f"{n}.effort" for n in names[: len(msg.effort)]]
+        return np.asarray(vals, np.float64), labels
+    if short == "Imu":
+        vals = _xyzw(msg.orientation) + _xyz(msg.angular_velocity) + _xyz(msg.linear_acceleration)
+        return np.asarray(vals), ["qx", "qy", "qz", "qw", "wx", "wy", "wz", "ax", "ay", "az"]
+    if short in ("Twist", "TwistStamped"):
+        t = msg.twist if short == "TwistStamped" else msg
+        return np.asarray(_xyz(t.linear) + _xyz(t.angular)), ["vx", "vy", "vz", "wx", "wy", "wz"]
+    if short == "Odometry":
+        p, tw = msg.pose.pose, msg.twist.twist
+        vals = _xyz(p.position) + _xyzw(p.orientation) + _xyz(tw.linear) + _xyz(tw.angular)
+        return np.asarray(vals), ["x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz", "wx", "wy", "wz"]
+    raise MmdsError(f"{msgtype} is not a low-dimensional type mmds imports")
+
+
+def transforms(msg) -> dict[str, list[float]]:
+    """``tf2_msgs/TFMessage`` -> {"parent->child": [x, y, z, qx, qy, qz, qw]}."""
+    return {f"{t.header.frame_id}->{t.child_frame_id}": _xyz(t.transform.translation) + _xyzw(t.transform.rotation)
+            for t in msg.transforms}

@@ -1,0 +1,31 @@
+"""Message types for reading bags: rosbags' ROS 2 store, the bag's own definitions, and the
+event-camera messages of the field (which neither rosbags nor ROS 2 bags usually carry).
+
+ROS 1 bags and MCAP files embed every definition; ROS 2 sqlite3 bags do not, so types outside
+ROS 2 Humble come from :data:`EXTRA` (``event_camera_msgs/EventPacket``, ``dvs_msgs/EventArray``,
+``prophesee_event_msgs/EventArray``) or stay unknown (a clear error naming topic and type).
+"""
+
+from __future__ import annotations
+
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+EXTRA = {
+    "event_camera_msgs/msg/EventPacket": "std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\n"
+                                         "uint64 time_base\nstring encoding\nbool is_bigendian\nuint8[] events\n",
+    "dvs_msgs/msg/Event": "uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nbool polarity\n",
+    "dvs_msgs/msg/EventArray": "std_msgs/Header header\nuint32 height\nuint32 width\ndvs_msgs/Event[] events\n",
+    "prophesee_event_msgs/msg/Event": "uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nint16 polarity\n",
+    "prophesee_event_msgs/msg/EventArray": "std_msgs/Header header\nuint32 height\nuint32 width\n"
+                                           "prophesee_event_msgs/Event[] events\n",
+}
+
+
+def base_typestore():
+    """ROS 2 Humble plus :data:`EXTRA` (AnyReader adds what each bag defines itself)."""
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    types = {}
+    for name, text in EXTRA.items():
+        types.update(get_types_from_msg(text, name))
+    ts.register(types)
+    return ts

@@ -1,0 +1,165 @@
+"""Reading real bags: event packets (evt3, libcaer) against independent decoders, image and camera
+messages, inspection and the starter map."""
+
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from mmds.errors import MmdsError
+from mmds.rosimport import decode
+from mmds.rosimport.events import PacketDecoder
+from mmds.rosimport.inspect import inspect_bags, open_reader
+from mmds.rosimport.msgtypes import base_typestore
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "testdata"
+pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/testdata is not here")
+
+
+def _packets(bag):
+    reader = open_reader([bag])
+    try:
+        for c, t, raw in reader.messages():
+            yield c, t, reader.deserialize(raw, c.msgtype)
+    finally:
+        reader.close()
+
+
+def _evt3_reference(payloads: list[bytes]) -> np.ndarray:
+    """(x, y, t_us, p) per event: a plain reading of the EVT 3.0 16-bit word format."""
+    out, y, base_x, pol, t_high, t_low = [], 0, 0, 0, 0, 0
+    for data in payloads:
+        for (w,) in struct.iter_unpack("<H", data):
+            kind, v = w >> 12, w & 0xFFF
+            t = (t_high << 12) | t_low
+            if kind == 0x0:  # EVT_ADDR_Y
+                y = v & 0x7FF
+            elif kind == 0x2:  # EVT_ADDR_X: one event
+                out.append((v & 0x7FF, y, t, 1 if v >> 11 else -1))
+            elif kind == 0x3:  # VECT_BASE_X
+                base_x, pol = v & 0x7FF, 1 if v >> 11 else -1
+            elif kind in (0x4, 0x5):  # VECT_12 / VECT_8: a validity mask from base_x
+                bits = 12 if kind == 0x4 else 8
+                out += [(base_x + i, y, t, pol) for i in range(bits) if v >> i & 1]
+                base_x += bits
+            elif kind == 0x6:
+                t_low = v
+            elif kind == 0x8:
+                t_high = v
+    return np.array(out, np.int64)
+
+
+def test_evt3_packets_match_an_independent_decoder():
+    dec, events, payloads = PacketDecoder("/event_camera/events"), [], []
+    for _, _, msg in _packets(DATA / "evt3_ros1.bag"):
+        payloads.append(bytes(msg.events))
+        events.append(dec.decode(msg))
+    ev = np.concatenate(events)
+    ref = _evt3_reference(payloads)
+    assert len(ev) == len(ref) == 343474 and dec.size == (480, 640)
+    np.testing.assert_array_equal(ev["x"], ref[:, 0])
+    np.testing.assert_array_equal(ev["y"], ref[:, 1])
+    np.testing.assert_array_equal(ev["t_ns"] - ev["t_ns"][0], 1000 * (ref[:, 2] - ref[0, 2]))
+    np.testing.assert_array_equal(ev["p"], ref[:, 3])
+    assert ev["x"].max() < 640 and ev["y"].max() < 480
+
+
+def test_libcaer_packets_match_an_independent_decoder():
+    dec, ev, ref = PacketDecoder("/event_camera/events"), [], []
+    for _, _, msg in _packets(DATA / "libcaer_ros2"):
+        ev.append(dec.decode(msg))
+        for data, ts in struct.iter_unpack("<II", bytes(msg.events)):
+            if data & 1:
+                ref.append((data >> 17, (data >> 2) & 0x7FFF, msg.time_base + 1000 * ts, 1 if data & 2 else -1))
+    ev = np.concatenate(ev)
+    ref = np.array(ref, dtype=np.int64)
+    assert len(ev) == len(ref) > 100_000
+    np.testing.assert_array_equal(ev["x"], ref[:, 0])
+    np.testing.assert_array_equal(ev["t_ns"], ref[:, 2])
+    assert ev["x"].max() < 640 and ev["y"].max() < 480
+    assert np.all(np.diff(ev["t_ns"]) >= 0)  # the timestamp rollover is absorbed by time_base
+
+
+def test_images_and_camera_info():
+    ts = base_typestore()
+    Image, Header, Time = ts.types["sensor_msgs/msg/Image"], ts.types["std_msgs/msg/Header"], \
+        ts.types["builtin_interfaces/msg/Time"]
+    rgb = np.random.default_rng(0).integers(0, 256, (4, 5, 3), dtype=np.uint8)
+
+    def msg(enc, arr, step, width=None):
+        return Image(header=Header(stamp=Time(sec=1, nanosec=2), frame_id="cam"), height=arr.shape[0],
+                     width=width or arr.shape[1], encoding=enc, is_bigendian=0, step=step,
+                     data=np.frombuffer(arr.tobytes(), np.uint8))
+
+    assert np.array_equal(decode.image("/c", msg("rgb8", rgb, 15))[1], rgb)
+    assert np.array_equal(decode.image("/c", msg("bgr8", rgb[..., ::-1].copy(), 15))[1], rgb)
+    padded = np.zeros((4, 16), np.uint8)  # rows padded to a 16-byte step
+    padded[:, :15] = rgb.reshape(4, 15)
+    assert np.array_equal(decode.image("/c", msg("rgb8", padded, 16, width=5))[1], rgb)
+    mm = np.array([[0, 1500], [2000, 65535]], np.uint16)
+    kind, d = decode.image("/d", msg("16UC1", mm, 4))
+    assert kind == "depth" and d.dtype == np.float32 and np.allclose(d, [[0, 1.5], [2.0, 65.535]])
+    m = np.array([[np.nan, 1.25], [-1.0, np.inf]], np.float32)
+    assert np.array_equal(decode.image("/d", msg("32FC1", m, 8))[1], [[0, 1.25], [0, 0]])
+    with pytest.raises(MmdsError, match="topic /c: image encoding 'yuv422' is not supported"):
+        decode.image("/c", msg("yuv422", rgb, 15))
+    # the ROS 2 MCAP bag: CameraInfo into the spec; its dummy 30-byte 640x480 image is refused clearly
+    seen = set()
+    for c, _, m2 in _packets(DATA / "sensor_msgs_ros2_mcap"):
+        if c.msgtype == "sensor_msgs/msg/CameraInfo":
+            info = decode.camera_info(m2)
+            assert np.asarray(info["K"]).shape == (3, 3) and isinstance(info["distortion_model"], str)
+            seen.add("info")
+        elif c.msgtype == "sensor_msgs/msg/Image":
+            with pytest.raises(MmdsError, match="640x480 rgb8 image needs 921600 bytes, the message has 30"):
+                decode.image(c.topic, m2)
+            seen.add("image")
+        elif c.msgtype == "sensor_msgs/msg/CompressedImage":
+            with pytest.raises(MmdsError, match="cannot decode the 'jpeg' image"):
+                decode.compressed_image(c.topic, m2)
+            seen.add("compressed")
+        elif c.msgtype in ("sensor_msgs/msg/JointState", "sensor_msgs/msg/Imu"):
+            vals, names = decode.lowdim(c.msgtype, m2)
+            assert len(vals) == len(names)
+            seen.add(c.msgtype)
+    assert {"info", "image", "compressed", "sensor_msgs/msg/Imu"} <= seen
+
+
+def test_compressed_jpeg_png_round_trip():
+    import io
+
+    from PIL import Image as PILImage
+
+    ts = base_typestore()
+    C, Header, Time = ts.types["sensor_msgs/msg/CompressedImage"], ts.types["std_msgs/msg/Header"], \
+        ts.types["builtin_interfaces/msg/Time"]
+    rgb = np.random.default_rng(1).integers(0, 256, (8, 8, 3), dtype=np.uint8)
+    buf = io.BytesIO()
+    PILImage.fromarray(rgb).save(buf, format="PNG")
+    m = C(header=Header(stamp=Time(sec=0, nanosec=0), frame_id=""), format="png",
+          data=np.frombuffer(buf.getvalue(), np.uint8))
+    assert np.array_equal(decode.compressed_image("/c", m)[1], rgb)
+
+
+def test_inspect_lists_topics_and_writes_a_starter_map(tmp_path):
+    topics = inspect_bags([DATA / "sensor_msgs_ros2_mcap"])
+    assert len(topics) == 94 and all(t.count == 2 for t in topics)
+    r = subprocess.run([sys.executable, "-m", "mmds", "import", str(DATA / "evt3_ros1.bag"), "--inspect", "--map",
+                        str(tmp_path / "map.yaml")], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, COLUMNS="200"))
+    assert r.returncode == 0, r.stderr
+    assert "event_camera_msgs/msg/EventPacket" in r.stdout and "517" in r.stdout
+    m = yaml.safe_load((tmp_path / "map.yaml").read_text())
+    assert m["streams"]["/event_camera/events"]["stream"] == "events.event_camera"
+    r = subprocess.run([sys.executable, "-m", "mmds", "import", str(tmp_path / "nope.bag"), "--inspect"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "no such bag" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "junk.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\x00" * 40)
+    r = subprocess.run([sys.executable, "-m", "mmds", "import", str(tmp_path / "junk.bag"), "--inspect"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "not a readable bag" in r.stderr and "Traceback" not in r.stderr
