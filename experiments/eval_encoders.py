@@ -52,7 +52,8 @@ def main() -> None:
         run = out / name
         t = time.perf_counter()
         cfg = EvalConfig(encoder=encoder, mode="finetune" if name == "scratch" else "frozen",
-                         env="dmc:cartpole-swingup", modalities=("rgb", "depth"), eval_conditions=("normal", "midnight"),
+                         env="dmc:cartpole-swingup", modalities=("rgb", "depth"),
+                         eval_conditions=("normal", "midnight"),
                          frames=args.frames, seeds=args.seeds, eval_every=args.frames // 4,
                          eval_episodes=args.eval_episodes, out=str(run), resume=run.exists(), options=agent)
         s = evaluate(cfg)

@@ -216,6 +216,20 @@ def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
     assert a == (tmp_path / "b" / "seed_0" / "policy" / "actor.safetensors").read_bytes()
 
 
+def test_ppo_resumes_and_runs_extend(tmp_path):
+    """PPO checkpoints after every update; --resume with more --frames continues a finished run."""
+    kw = dict(encoder="state", algo="ppo", env="dmc:cartpole-balance", seeds=1, eval_every=10**6, eval_episodes=1,
+              out=str(tmp_path / "ppo"), options={"num_envs": 2, "rollout_steps": 125, "minibatch_size": 125,
+                                                  "hidden": 16, "epochs": 1})
+    evaluate(EvalConfig(frames=2000, **kw))  # one update: 2 envs x 125 steps x 8 frames
+    ck = torch.load(tmp_path / "ppo" / "seed_0" / "checkpoint.pt", weights_only=False)
+    assert ck["frame"] == 2000 and ck["optim"]["updates"] == 1
+    s = evaluate(EvalConfig(frames=4000, resume=True, **kw))
+    train = [json.loads(x) for x in (tmp_path / "ppo" / "seed_0" / "train.jsonl").read_text().splitlines()]
+    assert [r["frame"] for r in train] == [2000, 4000] and s["frames"] == 4000
+    assert [f for f, _ in _returns(tmp_path / "ppo")] == [0, 2000, 4000]
+
+
 def test_iqm_and_stratified_bootstrap_against_hand_values():
     assert iqm([1, 2, 3, 4, 5, 6, 7, 8]) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
     assert iqm([10, 0, 100, 20]) == pytest.approx(15.0)  # middle two of 0, 10, 20, 100

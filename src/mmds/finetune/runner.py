@@ -116,6 +116,7 @@ def evaluate(cfg: EvalConfig, progress=None) -> dict:
     from mmds.versions import versions
 
     check(cfg)
+    resolve(cfg.encoder, cfg.modalities, cfg.cameras, cfg.size, cfg.frame_stack, 1.0, cfg.seed)  # its errors first
     from mmds.perf import tune_malloc
 
     tune_malloc()
@@ -422,7 +423,10 @@ class _Run:
 def run_seed(cfg: EvalConfig, seed: int, folder: Path, progress=None) -> dict:
     """Train and evaluate one seed in ``folder`` (resuming from its checkpoint with ``cfg.resume``)."""
     if (folder / "summary.json").is_file() and cfg.resume:
-        return json.loads((folder / "summary.json").read_text())
+        done = json.loads((folder / "summary.json").read_text())
+        if done["frames"] >= cfg.frames:
+            return done  # finished; a larger --frames continues it from its last checkpoint
+        (folder / "summary.json").unlink()
     if cfg.algo == "sac":
         return _sac_loop(_Run(cfg, seed, folder, progress))
     return _ppo_loop(_Run(cfg, seed, folder, progress))
