@@ -260,20 +260,24 @@ def test_report_of_two_runs(tmp_path):
 
 def test_eval_errors_are_one_line(tmp_path, exported):
     cases = [
-        (["--algo", "td3"], "unknown algorithm"),
-        (["--encoder", "random", "--mode", "finetune"], "not trained: use --mode frozen"),
-        (["--encoder", "nowhere"], "not an exported encoder folder"),
-        (["--frames", "lots"], "--frames 'lots'"),
-        (["--seeds", "0"], "--seeds must be at least 1"),
-        (["--eval-conditions", "normal,moonlight"], "moonlight"),
-        (["--env", "dmc:cartpole-fly"], "cartpole-fly"),
-        (["--encoder", str(exported), "--modalities", "rgb"], "does not match the encoder's streams"),
-        (["--option", "bogus=1"], "unknown sac option"),
+        (dict(algo="td3"), "unknown algorithm"),
+        (dict(encoder="random", mode="finetune"), "not trained: use --mode frozen"),
+        (dict(encoder="nowhere"), "not an exported encoder folder"),
+        (dict(seeds=0), "--seeds must be at least 1"),
+        (dict(eval_conditions=("normal", "moonlight")), "moonlight"),
+        (dict(env="dmc:cartpole-fly"), "cartpole-fly"),
+        (dict(encoder=str(exported), modalities=("rgb",)), "does not match the encoder's streams"),
+        (dict(options={"bogus": 1}), "unknown sac option"),
     ]
-    for args, msg in cases:
-        r = mmds_cli("eval", *args, "--out", str(tmp_path / "x"))
-        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
-        assert not (tmp_path / "x").exists()
+    for kw, msg in cases:
+        with pytest.raises(MmdsError, match=msg):
+            evaluate(EvalConfig(**({"out": str(tmp_path / "x")} | kw)))
+        assert not (tmp_path / "x").exists(), kw
+    r = mmds_cli("eval", "--frames", "lots", "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "--frames 'lots'" in r.stderr and "Traceback" not in r.stderr
+    r = mmds_cli("eval", "--encoder", str(exported), "--modalities", "rgb", "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert not (tmp_path / "x").exists()
     r = mmds_cli("report", str(tmp_path), "--out", str(tmp_path / "rep"))
     assert r.returncode == 2 and "not a finished `mmds eval` run" in r.stderr
     (tmp_path / "full").mkdir()
