@@ -38,12 +38,13 @@ def main() -> None:
     from mmds.finetune.report import report
 
     pre = Path(args.pretrained)
-    if not all((pre / m / "encoder" / "encoder.json").is_file() for m in ("a2c", "dmr", "ddm", "random")):
+    needed = [m for m in ("a2c", "dmr", "ddm", "random") if m in args.runs.split(",")]
+    if not all((pre / m / "encoder" / "encoder.json").is_file() for m in needed):
         import subprocess
         import sys
 
         subprocess.run([sys.executable, str(Path(__file__).with_name("probe_methods.py")), "--out", str(pre),
-                        "--methods", "random,a2c,dmr,ddm"], check=True)
+                        "--methods", ",".join(needed)], check=True)
     out = Path(args.out)
     agent = {"batch_size": args.batch_size, "hidden": args.hidden, "seed_steps": 250}
     done = []
