@@ -148,25 +148,16 @@ def _object(root: str, sha: str) -> str:
     return f"{root}/{OBJECTS}/{sha[:2]}/{sha}"
 
 
-def _atomic_put(fs, lpath: str, rpath: str) -> None:
-    """Whole file or nothing under ``rpath`` (object stores write a PUT atomically)."""
-    if _is_local(fs):
-        tmp = f"{rpath}.tmp-{uuid.uuid4().hex[:8]}"
-        fs.makedirs(rpath.rsplit("/", 1)[0], exist_ok=True)
-        fs.put_file(lpath, tmp)
-        fs.mv(tmp, rpath)
-    else:
-        fs.put_file(lpath, rpath)
-
-
-def _atomic_pipe(fs, rpath: str, data: bytes) -> None:
-    if _is_local(fs):
-        tmp = f"{rpath}.tmp-{uuid.uuid4().hex[:8]}"
-        fs.makedirs(rpath.rsplit("/", 1)[0], exist_ok=True)
-        fs.pipe_file(tmp, data)
-        fs.mv(tmp, rpath)
-    else:
-        fs.pipe_file(rpath, data)
+def _atomic_write(fs, rpath: str, write) -> None:
+    """``write(path)`` so that ``rpath`` holds the whole file or nothing: object stores write a PUT
+    atomically; on file systems a temporary file is renamed."""
+    if not _is_local(fs):
+        write(rpath)
+        return
+    tmp = f"{rpath}.tmp-{uuid.uuid4().hex[:8]}"
+    fs.makedirs(rpath.rsplit("/", 1)[0], exist_ok=True)
+    write(tmp)
+    fs.mv(tmp, rpath)
 
 
 def publish(src: str | Path, url: str, check: bool = True, storage_options: dict | None = None,
@@ -197,7 +188,8 @@ def publish(src: str | Path, url: str, check: bool = True, storage_options: dict
             if have.get(f["sha256"]) != f["size"]:
                 todo.setdefault(f["sha256"], rel)  # identical files upload once
         _upload(fs, src, root, todo, progress, workers)
-        _atomic_pipe(fs, f"{root}/{MANIFEST}", json.dumps(man, indent=1).encode())
+        data = json.dumps(man, indent=1).encode()
+        _atomic_write(fs, f"{root}/{MANIFEST}", lambda p: fs.pipe_file(p, data))
     except MmdsError:
         raise
     except Exception as exc:  # noqa: BLE001 - backend errors become one line
@@ -212,7 +204,7 @@ def _upload(fs, src: Path, root: str, todo: dict[str, str], progress, workers: i
         return
     if _is_local(fs):
         for sha, rel in todo.items():
-            _atomic_put(fs, str(src / rel), _object(root, sha))
+            _atomic_write(fs, _object(root, sha), lambda p, rel=rel: fs.put_file(str(src / rel), p))
             if progress:
                 progress((src / rel).stat().st_size)
         return
