@@ -17,8 +17,20 @@ from mmds.rosimport.events import PacketDecoder
 from mmds.rosimport.inspect import inspect_bags, open_reader
 from mmds.rosimport.msgtypes import base_typestore
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "testdata"
-pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="../shared/testdata is not here")
+
+def _testdata() -> Path:
+    """The shared recordings: $MMDS_TESTDATA, ../shared/testdata beside the checkout, shared/ inside it,
+    or the workspace's /work/shared/testdata."""
+    repo = Path(__file__).resolve().parents[1]
+    for c in (os.environ.get("MMDS_TESTDATA"), repo.parent / "shared" / "testdata", repo / "shared" / "testdata",
+              "/work/shared/testdata"):
+        if c and (Path(c) / "evt3_ros1.bag").is_file():
+            return Path(c)
+    return repo.parent / "shared" / "testdata"
+
+
+DATA = _testdata()
+pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared/testdata not found (set MMDS_TESTDATA)")
 
 
 def _packets(bag):
