@@ -523,10 +523,14 @@ def _ppo_loop(run: _Run) -> dict:
     rows = [f.observe(e.reset(seed=int(run.rng.integers(2**31)))[0], True) for f, e in zip(feats, envs, strict=True)]
     ep_ret = np.zeros(N)
 
-    def batch_of(rs: list[dict]):
+    def stacked() -> dict[str, np.ndarray]:
+        """{feature: (N, S, C, H, W)}: every environment's current frame stack, gathered once."""
+        cur = [f.pipe.current() for f in feats]
+        return {k: np.stack([c[k] for c in cur]) for k in run.source.streams}
+
+    def batch_of(rs: list[dict], frames: dict | None = None):
         if run.finetune:
-            return to_inputs({k: np.stack([f.pipe.current()[k] for f in feats]) for k in run.source.streams},
-                             run.device)
+            return to_inputs(frames if frames is not None else stacked(), run.device)
         return torch.from_numpy(np.stack([r["h"] for r in rs])).to(run.device)
 
     while run.frame < cfg.frames:
@@ -535,10 +539,10 @@ def _ppo_loop(run: _Run) -> dict:
         rew, disc, done_buf, next_val = (np.zeros((T, N), np.float32) for _ in range(4))
         finished = []
         for t in range(T):
-            x = batch_of(rows)
+            frames = stacked() if run.finetune else None
+            x = batch_of(rows, frames)
             a, logp, v = run.agent.act(x, gen=run.gen)
-            obs_buf.append({k: np.stack([f.pipe.current()[k] for f in feats]) for k in run.source.streams}
-                           if run.finetune else x.cpu())
+            obs_buf.append(frames if run.finetune else x.cpu())
             act_buf.append(a.cpu())
             logp_buf.append(logp.cpu())
             val_buf.append(v.cpu().numpy())

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from mmds.datasets.mcap_writer import DVS_EVENT_ARRAY_MSG, DVS_EVENT_MSG
+
 EXTRA = {
     "event_camera_msgs/msg/EventPacket": "std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\n"
                                          "uint64 time_base\nstring encoding\nbool is_bigendian\nuint8[] events\n",
-    "dvs_msgs/msg/Event": "uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nbool polarity\n",
-    "dvs_msgs/msg/EventArray": "std_msgs/Header header\nuint32 height\nuint32 width\ndvs_msgs/Event[] events\n",
+    "dvs_msgs/msg/Event": DVS_EVENT_MSG,  # the definitions mmds' own MCAP writer uses
+    "dvs_msgs/msg/EventArray": DVS_EVENT_ARRAY_MSG,
     "prophesee_event_msgs/msg/Event": "uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nint16 polarity\n",
     "prophesee_event_msgs/msg/EventArray": "std_msgs/Header header\nuint32 height\nuint32 width\n"
                                            "prophesee_event_msgs/Event[] events\n",
