@@ -284,3 +284,6 @@ def test_eval_errors_are_one_line(tmp_path, exported):
     (tmp_path / "full" / "x").write_text("")
     with pytest.raises(MmdsError, match="not empty"):
         evaluate(_tiny(tmp_path, "full", encoder="blind"))
+    evaluate(_tiny(tmp_path, "done", encoder="blind", frames=8, eval_every=8))
+    with pytest.raises(MmdsError, match="was run with a different --seed"):
+        evaluate(_tiny(tmp_path, "done", encoder="blind", seed=5, resume=True))

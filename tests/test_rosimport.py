@@ -175,3 +175,14 @@ def test_inspect_lists_topics_and_writes_a_starter_map(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mmds", "import", str(tmp_path / "junk.bag"), "--inspect"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "not a readable bag" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_event_packet_errors_name_the_topic():
+    from types import SimpleNamespace
+
+    msg = SimpleNamespace(encoding="mono", height=4, width=4, events=b"", time_base=0)
+    with pytest.raises(MmdsError, match="topic /ev: event encoding 'mono' is not supported"):
+        PacketDecoder("/ev").decode(msg)
+    msg = SimpleNamespace(encoding="libcaer", height=4, width=4, events=b"\x01" * 12, time_base=0)
+    with pytest.raises(MmdsError, match="topic /ev: libcaer packet of 12 bytes is not a whole number"):
+        PacketDecoder("/ev").decode(msg)
