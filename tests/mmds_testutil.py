@@ -1,5 +1,9 @@
 """Helpers shared by the tests."""
 
+import os
+import struct
+from pathlib import Path
+
 import numpy as np
 
 
@@ -14,3 +18,38 @@ def run_steps(env, n: int, seed: int = 0, action: float | None = None):
         obs, _r, _te, _tr, info = env.step(a)
         out.append((obs, info))
     return out
+
+
+def find_testdata() -> Path:
+    """The shared recordings: $MMDS_TESTDATA, ../shared/testdata beside the checkout, shared/ inside it,
+    or the workspace's /work/shared/testdata."""
+    repo = Path(__file__).resolve().parents[1]
+    for c in (os.environ.get("MMDS_TESTDATA"), repo.parent / "shared" / "testdata", repo / "shared" / "testdata",
+              "/work/shared/testdata"):
+        if c and (Path(c) / "evt3_ros1.bag").is_file():
+            return Path(c)
+    return repo.parent / "shared" / "testdata"
+
+
+def evt3_reference(payloads: list[bytes]) -> np.ndarray:
+    """(x, y, t_us, p) per event: a plain reading of the EVT 3.0 16-bit word format."""
+    out, y, base_x, pol, t_high, t_low = [], 0, 0, 0, 0, 0
+    for data in payloads:
+        for (w,) in struct.iter_unpack("<H", data):
+            kind, v = w >> 12, w & 0xFFF
+            t = (t_high << 12) | t_low
+            if kind == 0x0:  # EVT_ADDR_Y
+                y = v & 0x7FF
+            elif kind == 0x2:  # EVT_ADDR_X: one event
+                out.append((v & 0x7FF, y, t, 1 if v >> 11 else -1))
+            elif kind == 0x3:  # VECT_BASE_X
+                base_x, pol = v & 0x7FF, 1 if v >> 11 else -1
+            elif kind in (0x4, 0x5):  # VECT_12 / VECT_8: a validity mask from base_x
+                bits = 12 if kind == 0x4 else 8
+                out += [(base_x + i, y, t, pol) for i in range(bits) if v >> i & 1]
+                base_x += bits
+            elif kind == 0x6:
+                t_low = v
+            elif kind == 0x8:
+                t_high = v
+    return np.array(out, np.int64)

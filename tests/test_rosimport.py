@@ -5,7 +5,6 @@ import os
 import struct
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,20 +15,9 @@ from mmds.rosimport import decode
 from mmds.rosimport.events import PacketDecoder
 from mmds.rosimport.inspect import inspect_bags, open_reader
 from mmds.rosimport.msgtypes import base_typestore
+from mmds_testutil import evt3_reference, find_testdata
 
-
-def _testdata() -> Path:
-    """The shared recordings: $MMDS_TESTDATA, ../shared/testdata beside the checkout, shared/ inside it,
-    or the workspace's /work/shared/testdata."""
-    repo = Path(__file__).resolve().parents[1]
-    for c in (os.environ.get("MMDS_TESTDATA"), repo.parent / "shared" / "testdata", repo / "shared" / "testdata",
-              "/work/shared/testdata"):
-        if c and (Path(c) / "evt3_ros1.bag").is_file():
-            return Path(c)
-    return repo.parent / "shared" / "testdata"
-
-
-DATA = _testdata()
+DATA = find_testdata()
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared/testdata not found (set MMDS_TESTDATA)")
 
 
@@ -42,37 +30,13 @@ def _packets(bag):
         reader.close()
 
 
-def _evt3_reference(payloads: list[bytes]) -> np.ndarray:
-    """(x, y, t_us, p) per event: a plain reading of the EVT 3.0 16-bit word format."""
-    out, y, base_x, pol, t_high, t_low = [], 0, 0, 0, 0, 0
-    for data in payloads:
-        for (w,) in struct.iter_unpack("<H", data):
-            kind, v = w >> 12, w & 0xFFF
-            t = (t_high << 12) | t_low
-            if kind == 0x0:  # EVT_ADDR_Y
-                y = v & 0x7FF
-            elif kind == 0x2:  # EVT_ADDR_X: one event
-                out.append((v & 0x7FF, y, t, 1 if v >> 11 else -1))
-            elif kind == 0x3:  # VECT_BASE_X
-                base_x, pol = v & 0x7FF, 1 if v >> 11 else -1
-            elif kind in (0x4, 0x5):  # VECT_12 / VECT_8: a validity mask from base_x
-                bits = 12 if kind == 0x4 else 8
-                out += [(base_x + i, y, t, pol) for i in range(bits) if v >> i & 1]
-                base_x += bits
-            elif kind == 0x6:
-                t_low = v
-            elif kind == 0x8:
-                t_high = v
-    return np.array(out, np.int64)
-
-
 def test_evt3_packets_match_an_independent_decoder():
     dec, events, payloads = PacketDecoder("/event_camera/events"), [], []
     for _, _, msg in _packets(DATA / "evt3_ros1.bag"):
         payloads.append(bytes(msg.events))
         events.append(dec.decode(msg))
     ev = np.concatenate(events)
-    ref = _evt3_reference(payloads)
+    ref = evt3_reference(payloads)
     assert len(ev) == len(ref) == 343474 and dec.size == (480, 640)
     np.testing.assert_array_equal(ev["x"], ref[:, 0])
     np.testing.assert_array_equal(ev["y"], ref[:, 1])

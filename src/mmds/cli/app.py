@@ -196,9 +196,11 @@ def info(
         table.add_row(st["key"], st["modality"], "x".join(map(str, st["shape"])), st["dtype"], st["unit"])
     out.print(table)
     for cam in d["cameras"]:
-        K = cam["K"]
-        out.print(f"camera {cam['name']}: {cam['width']}x{cam['height']}, fovy {cam['fovy_deg']:g} deg, "
-                  f"fx=fy={K[0][0]:.2f}, cx={K[0][2]:.1f}, cy={K[1][2]:.1f}")
+        K = cam.get("K")
+        fov = f", fovy {cam['fovy_deg']:g} deg" if "fovy_deg" in cam else ""
+        intr = f", fx={K[0][0]:.2f}, fy={K[1][1]:.2f}, cx={K[0][2]:.1f}, cy={K[1][2]:.1f}" if K else \
+            " (no camera info)"
+        out.print(f"camera {cam['name']}: {cam['width']}x{cam['height']}{fov}{intr}")
     if d["unmerged_episodes"]:
         out.print(f"[yellow]{len(d['unmerged_episodes'])} finished episodes are not merged yet: "
                   "run `mmds collect --resume`[/]")
@@ -419,27 +421,73 @@ def pull(
 def import_(
     bags: Annotated[list[str], typer.Argument(help="ROS 1 .bag files, ROS 2 bag folders (sqlite3 / MCAP) or .mcap "
                                               "files.")],
-    inspect: Annotated[bool, typer.Option("--inspect", help="Print topics, types, counts and rates; with --map, "
-                                          "write a starter map there.")] = False,
-    map_file: Annotated[str, typer.Option("--map", help="Map file (topic -> stream), YAML.")] = "",
+    inspect: Annotated[bool, typer.Option("--inspect", help="Only print topics, types, counts and rates; with "
+                                          "--map, write a starter map there.")] = False,
+    map_file: Annotated[str, typer.Option("--map", help="Map file (topic -> stream), YAML; default: map by "
+                                          "message type.")] = "",
+    fps: Annotated[float, typer.Option(help="Frame rate every stream is aligned to (default: the first image "
+                                       "topic's rate).")] = 0.0,
+    out_dir: Annotated[str, typer.Option("--out", help="New dataset folder.")] = "",
+    split: Annotated[str, typer.Option(help="Episodes: bag (one per bag) or gap (all bags as one timeline, cut "
+                                       "at time gaps). Default: the map's, else bag.")] = "",
+    gap: Annotated[float, typer.Option("--gap", help="With --split gap: seconds without messages that end an "
+                                       "episode (default 1.0).")] = 0.0,
+    time_base: Annotated[str, typer.Option("--time", help="auto (header stamps when every message has one), "
+                                           "header or receive.")] = "auto",
+    skip_unknown: Annotated[bool, typer.Option("--skip-unknown", help="Leave out (and list) topics of unknown "
+                                               "types or encodings, or that do not decode.")] = False,
+    depth_max: Annotated[float, typer.Option("--depth-max", help="Depth video range in metres (deeper clips).")]
+    = 0.0,
+    codec: Annotated[str, typer.Option(help="RGB video codec: h264, libsvtav1 or hevc.")] = "h264",
+    task: Annotated[str, typer.Option(help="LeRobot task string (default: the bag's name).")] = "",
 ) -> None:
-    """Turn ROS bags into mmds datasets (so far: --inspect and the starter map)."""
+    """Turn ROS bags into mmds datasets (LeRobot v3 + event sidecar), aligned to one frame rate."""
     from mmds.rosimport.inspect import inspect_bags, starter_map, write_map
 
-    if not inspect:
-        raise MmdsError("writing datasets from bags is not available yet (issue 6 is in progress): "
-                        "`mmds import --inspect BAG [--map MAP.yaml]` lists the topics and writes a starter map")
-    topics = inspect_bags(bags)
-    chosen = starter_map(topics)["streams"]
-    table = Table(title=f"{len(topics)} topics in {', '.join(bags)}")
-    for col in ("topic", "type", "messages", "rate (Hz)", "becomes"):
-        table.add_column(col, justify="right" if col in ("messages", "rate (Hz)") else "left")
-    for t in topics:
-        table.add_row(t.topic, t.msgtype, str(t.count), f"{t.rate_hz:.1f}",
-                      chosen[t.topic]["stream"] if t.topic in chosen else "[dim]-[/]")
+    if inspect:
+        topics = inspect_bags(bags)
+        chosen = starter_map(topics)["streams"]
+        table = Table(title=f"{len(topics)} topics in {', '.join(bags)}")
+        for col in ("topic", "type", "messages", "rate (Hz)", "becomes"):
+            table.add_column(col, justify="right" if col in ("messages", "rate (Hz)") else "left")
+        for t in topics:
+            becomes = chosen[t.topic]["stream"] or "[dim]-[/]"
+            table.add_row(t.topic, t.msgtype, str(t.count), f"{t.rate_hz:.1f}", becomes)
+        out.print(table)
+        if map_file:
+            out.print(f"starter map: {write_map(topics, map_file)}")
+        return
+    from mmds.rosimport.importer import ImportConfig, import_bags
+
+    if not out_dir:
+        raise MmdsError("give --out DIR (a new folder for the dataset), or --inspect to only list the topics")
+    cfg = ImportConfig(bags=tuple(bags), out=out_dir, map=map_file or None, fps=fps or None, split=split or None,
+                       gap_s=gap or None, time=time_base, skip_unknown=skip_unknown, depth_max=depth_max or None,
+                       codec=codec, task=task or None)
+    with LazyBar(None, "messages", "importing", console) as advance:
+        s = import_bags(cfg, progress=advance)
+    if s["map_source"] == "by message type":
+        chose = ", ".join(f"{t} -> {v['stream']}" for t, v in s["map"]["streams"].items())
+        out.print(f"mapped by message type: {chose}")
+    table = Table(title=f"alignment to {s['fps']:g} fps ({', '.join(s['time_base'])} time)")
+    for col in ("topic", "stream", "align", "messages", "used", "error mean (ms)", "error max (ms)", "events",
+                "dropped"):
+        table.add_column(col, justify="left" if col in ("topic", "stream", "align") else "right")
+    for r in s["streams"]:
+        ev = r["align"] == "window"
+        table.add_row(r["topic"], r["stream"], r["align"], str(r["messages"]), str(r["used"]),
+                      f"{r['error']['mean_ms']:.2f}", f"{r['error']['max_ms']:.2f}", str(r["events"]) if ev else "",
+                      str(r["events_dropped"]) if ev else "")
     out.print(table)
-    if map_file:
-        out.print(f"starter map: {write_map(topics, map_file)}")
+    for sk in s["skipped"]:
+        out.print(f"[yellow]left out[/] {sk['topic']} ({sk['type']}): {sk['reason']}")
+    if s["unmapped"]:
+        out.print(f"[dim]not imported: {len(s['unmapped'])} topics ("
+                  + ", ".join(f"{u['topic']}: {u['reason']}" for u in s["unmapped"][:6])
+                  + (", ..." if len(s["unmapped"]) > 6 else "") + ")[/]")
+    out.print(f"[bold green]imported[/] {s['episodes']} episodes, {s['frames']} frames, {s['events']} events, "
+              f"{s['bytes'] / 2**20:.1f} MiB in {s['seconds']:.1f} s")
+    out.print(f"dataset: {s['out']}")
 
 
 def _frames(value: str) -> int:

@@ -30,7 +30,7 @@ def dataset_info(root: str | Path) -> dict:
         "bytes": sum(parts.values()), "bytes_by_part": parts,
         "streams": [{k: s[k] for k in ("key", "modality", "shape", "dtype", "unit", "camera")}
                     for s in spec["streams"]],
-        "cameras": spec["cameras"], "policy": meta.get("policy"), "seed": meta["config"]["seed"],
+        "cameras": spec["cameras"], "policy": meta.get("policy"), "seed": meta.get("config", {}).get("seed"),
         "unmerged_episodes": list(layout.finished_staged(root)),
         "spec": spec,
     }

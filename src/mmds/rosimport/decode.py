@@ -4,7 +4,8 @@ Images: ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8 -> RGB ``(H, W, 3
 ``(H, W) uint16``; 16UC1 in millimetres and 32FC1 in metres -> depth ``(H, W) float32`` metres, 0 =
 invalid), ``sensor_msgs/CompressedImage`` (jpeg / png through Pillow, and ``compressedDepth``: the
 12-byte header then a 16-bit PNG, 16UC1 mm or 32FC1 inverse-quantised), ``sensor_msgs/CameraInfo``
-(intrinsics for the spec). Low-dimensional: JointState, Imu, Twist / TwistStamped, Odometry, tf.
+(intrinsics for the spec). Low-dimensional: JointState, Imu, Twist / TwistStamped, Odometry,
+std_msgs Float32 / Float64 (MultiArray), tf.
 Every problem raises one line naming the topic.
 """
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from mmds.errors import MmdsError
 
-IMAGE_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "16uc1", "32fc1")
+IMAGE_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "16uc1", "32fc1", "16sc1")
 
 
 def stamp_ns(msg, fallback: int) -> int:
@@ -29,14 +30,15 @@ def stamp_ns(msg, fallback: int) -> int:
 
 
 def image(topic: str, msg) -> tuple[str, np.ndarray]:
-    """``sensor_msgs/Image`` -> (``rgb`` | ``depth`` | ``mono16``, array)."""
+    """``sensor_msgs/Image`` -> (``rgb`` | ``depth`` | ``segmentation``, array): RGB ``(H, W, 3) uint8``
+    (mono16 scaled to 8 bits), depth ``(H, W) float32`` metres, segmentation ``(H, W) int16`` (16SC1)."""
     enc = str(msg.encoding).lower()
     if enc not in IMAGE_ENCODINGS:
         raise MmdsError(f"topic {topic}: image encoding {msg.encoding!r} is not supported "
                         f"({', '.join(IMAGE_ENCODINGS)}); use --skip-unknown to leave it out")
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     ch, dtype = {"rgb8": (3, "u1"), "bgr8": (3, "u1"), "rgba8": (4, "u1"), "bgra8": (4, "u1"), "mono8": (1, "u1"),
-                 "mono16": (1, "u2"), "16uc1": (1, "u2"), "32fc1": (1, "f4")}[enc]
+                 "mono16": (1, "u2"), "16uc1": (1, "u2"), "32fc1": (1, "f4"), "16sc1": (1, "i2")}[enc]
     item = np.dtype(dtype).itemsize
     data = np.frombuffer(bytes(msg.data), np.uint8)
     if step < w * ch * item or data.size < h * step:
@@ -51,8 +53,10 @@ def image(topic: str, msg) -> tuple[str, np.ndarray]:
         return "rgb", np.ascontiguousarray(arr[..., 2::-1])
     if enc == "mono8":
         return "rgb", np.repeat(arr, 3, axis=2)
-    if enc == "mono16":
-        return "mono16", arr[..., 0].astype(np.uint16)
+    if enc == "mono16":  # 16-bit grey (infrared, ...): the top 8 bits as RGB
+        return "rgb", np.repeat((arr.astype(np.uint16) >> 8).astype(np.uint8), 3, axis=2)
+    if enc == "16sc1":
+        return "segmentation", arr[..., 0].astype(np.int16)
     return "depth", _depth_metres(arr[..., 0], enc)
 
 
@@ -133,6 +137,12 @@ def lowdim(msgtype: str, msg) -> tuple[np.ndarray, list[str]]:
         p, tw = msg.pose.pose, msg.twist.twist
         vals = _xyz(p.position) + _xyzw(p.orientation) + _xyz(tw.linear) + _xyz(tw.angular)
         return np.asarray(vals), ["x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz", "wx", "wy", "wz"]
+    if short in ("Float32MultiArray", "Float64MultiArray"):
+        vals = np.asarray(msg.data, np.float64)
+        label = msg.layout.dim[0].label if len(msg.layout.dim) else "value"
+        return vals, [f"{label}[{i}]" for i in range(len(vals))]
+    if short in ("Float32", "Float64"):
+        return np.asarray([float(msg.data)]), ["value"]
     raise MmdsError(f"{msgtype} is not a low-dimensional type mmds imports")
 
 

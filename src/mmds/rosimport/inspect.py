@@ -2,9 +2,8 @@
 
 Reads ROS 1 bags, ROS 2 bags (sqlite3, MCAP) and bare ``.mcap`` files through rosbags'
 ``AnyReader`` (metadata only: no message is deserialised). Each topic gets the stream it would
-become by its message type (``images.<name>`` for images, ``images.<name>_depth`` for depth
-encodings, ``events.<name>`` for event messages, ``state`` / ``action`` for low-dimensional ones,
-camera info into the spec, tf as extrinsics) — the starter map, written as YAML for editing.
+become by its message type (:func:`mmds.rosimport.mapping.auto_map`) — the starter map, written
+as YAML for editing.
 """
 
 from __future__ import annotations
@@ -13,17 +12,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mmds.errors import MmdsError
-
-#: message type -> the kind of stream it becomes
-KIND = {
-    "sensor_msgs/msg/Image": "image", "sensor_msgs/msg/CompressedImage": "image",
-    "sensor_msgs/msg/CameraInfo": "camera_info",
-    "event_camera_msgs/msg/EventPacket": "events", "dvs_msgs/msg/EventArray": "events",
-    "prophesee_event_msgs/msg/EventArray": "events",
-    "sensor_msgs/msg/JointState": "state", "sensor_msgs/msg/Imu": "state", "nav_msgs/msg/Odometry": "state",
-    "geometry_msgs/msg/Twist": "action", "geometry_msgs/msg/TwistStamped": "action",
-    "tf2_msgs/msg/TFMessage": "tf",
-}
+from mmds.rosimport.mapping import KIND, auto_map
 
 
 @dataclass
@@ -78,29 +67,12 @@ def inspect_bags(paths: list[str | Path]) -> list[TopicInfo]:
         reader.close()
 
 
-def _name(topic: str) -> str:
-    parts = [p for p in topic.strip("/").split("/") if p not in ("image_raw", "image", "compressed", "events")]
-    return (parts[-1] if parts else topic.strip("/")).replace(".", "_") or "camera"
-
-
 def starter_map(topics: list[TopicInfo]) -> dict:
-    """The map that import would use without ``--map``: topic -> stream by message type."""
-    streams, seen = {}, set()
+    """The map that import would use without ``--map`` (topics it leaves out: ``stream: null``)."""
+    m = auto_map({t.topic: t.msgtype for t in topics}).to_dict()
     for t in topics:
-        if t.kind is None:
-            continue
-        name = _name(t.topic)
-        key = {"image": f"images.{name}", "events": f"events.{name}", "state": "state", "action": "action",
-               "camera_info": f"camera_info.{name}", "tf": "tf"}[t.kind]
-        if "depth" in t.topic.lower() and t.kind == "image":
-            key = f"images.{name}_depth"
-        base, i = key, 1
-        while key in seen and t.kind in ("image", "events", "camera_info"):
-            i += 1
-            key = f"{base}{i}"
-        seen.add(key)
-        streams[t.topic] = {"stream": key, "type": t.msgtype}
-    return {"format": "mmds-import-map/1", "streams": streams, "episodes": {"split": "per_bag", "gap_s": 1.0}}
+        m["streams"].setdefault(t.topic, {"stream": None, "type": t.msgtype})
+    return m
 
 
 def write_map(topics: list[TopicInfo], path: str | Path) -> Path:

@@ -1,0 +1,656 @@
+"""``mmds import BAG… --fps F --out DIR``: ROS bags -> the LeRobot v3 + sidecar dataset ``collect`` writes.
+
+Two passes over each group of bags (one group per bag with ``split: bag``; all bags as one
+timeline with ``split: gap``):
+
+1. every mapped message except images is decoded — low-dimensional values, events (stateful
+   packet decoders, fed in bag order), camera info, tf — and every message's header stamp and
+   receive time are kept; the first image of each topic is decoded to learn its kind and size.
+   Then the time base is chosen (``auto``: header stamps when every mapped message has one,
+   else receive times), the group is cut into episodes, and each episode's frame times are laid
+   out at ``fps`` over the span where every image and low-dimensional stream has data
+   (events alone: from the first to the last event), see :mod:`mmds.rosimport.align`;
+2. image messages are decoded in bag order — only those some frame shows — and each frame is
+   written as soon as its images are in, so memory holds a few images, not the bag.
+
+Episodes are staged and committed as ``collect`` does (:mod:`mmds.datasets.layout`): until the
+final commit the folder has no ``meta/mmds.json`` and reads as incomplete; on an error the
+output folder is removed. The alignment report (per stream: samples, used, error mean / max in
+ms, events dropped) goes into ``meta/mmds.json`` under ``import`` and is returned.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import gc
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmds.datasets import layout, lerobot_io
+from mmds.datasets.episode_writer import FastEpisodeDataset
+from mmds.datasets.features import lerobot_features, to_frame
+from mmds.datasets.sidecar import write_events
+from mmds.errors import MmdsError
+from mmds.rosimport import align, decode
+from mmds.rosimport.events import PacketDecoder, event_array
+from mmds.rosimport.inspect import open_reader
+from mmds.rosimport.mapping import ImportMap, TopicMap, auto_map, load_map, stream_name
+from mmds.sensors.events import EVENT_DTYPE
+from mmds.spec import StreamSpec
+from mmds.versions import versions
+
+TIME_BASES = ("auto", "header", "receive")
+EVENT_BINS = 5
+DEFAULT_DEPTH_MAX = 10.0
+
+
+@dataclass
+class ImportConfig:
+    """Options of ``mmds import`` (``map`` None: map by message type)."""
+
+    bags: tuple[str, ...] = ()
+    out: str = "data/imported"
+    map: str | None = None
+    fps: float | None = None
+    split: str | None = None  # bag | gap (default: the map's, else bag)
+    gap_s: float | None = None
+    time: str = "auto"
+    skip_unknown: bool = False
+    depth_max: float | None = None
+    codec: str = "h264"
+    task: str | None = None
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+
+@dataclass
+class _Topic:
+    """Pass-1 record of one mapped topic."""
+
+    map: TopicMap
+    stamps: list[int] = field(default_factory=list)
+    recv: list[int] = field(default_factory=list)
+    kind: str | None = None  # images: rgb | depth | segmentation
+    shape: tuple[int, ...] | None = None
+    values: list[np.ndarray] = field(default_factory=list)
+    names: list[str] | None = None
+    decoder: PacketDecoder | None = None
+    events: list[np.ndarray] = field(default_factory=list)
+    size: tuple[int, int] | None = None  # events: (height, width)
+    info: dict | None = None  # camera info
+    transforms: dict = field(default_factory=dict)
+    skipped: str | None = None
+    times: np.ndarray | None = None  # chosen time base, per message (bag order)
+    assigned: np.ndarray | None = None  # events: which belong to some episode
+
+
+# ---- pass 1 ---------------------------------------------------------------------------------
+def _decode_first_pass(rec: _Topic, msg, t_recv: int) -> None:
+    tm = rec.map
+    rec.recv.append(t_recv)
+    rec.stamps.append(decode.stamp_ns(msg, 0))
+    fam = tm.family
+    if fam == "images":
+        if rec.kind is None:
+            kind, arr = _image(tm, msg)
+            rec.kind, rec.shape = kind, arr.shape
+    elif fam == "events":
+        if tm.msgtype.endswith("EventPacket"):
+            rec.decoder = rec.decoder or PacketDecoder(tm.topic)
+            rec.events.append(rec.decoder.decode(msg))
+            rec.size = rec.decoder.size
+        else:
+            rec.events.append(event_array(msg))
+            rec.size = (int(msg.height), int(msg.width))
+    elif fam == "lowdim":
+        vals, names = decode.lowdim(tm.msgtype, msg)
+        if rec.names is None:
+            rec.names = names
+        elif len(vals) != len(rec.names):
+            raise MmdsError(f"topic {tm.topic}: message {len(rec.values)} has {len(vals)} values, the first had "
+                            f"{len(rec.names)} (names {rec.names[:4]}...)")
+        rec.values.append(vals)
+    elif fam == "camera_info":
+        rec.info = rec.info or decode.camera_info(msg)
+    elif fam == "tf":
+        for k, v in decode.transforms(msg).items():
+            rec.transforms.setdefault(k, v)
+
+
+def _image(tm: TopicMap, msg) -> tuple[str, np.ndarray]:
+    if tm.msgtype.endswith("CompressedImage"):
+        return decode.compressed_image(tm.topic, msg)
+    return decode.image(tm.topic, msg)
+
+
+def _bag_error(paths, exc: Exception) -> MmdsError:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return MmdsError(f"{', '.join(map(str, paths))}: the bag is truncated or corrupt ({type(exc).__name__}: "
+                     f"{text[:160]}); re-record or repair it (e.g. `ros2 bag reindex`)")
+
+
+def _first_pass(paths: list[Path], imap: ImportMap, skip: bool, skipped: list[dict], progress) -> dict[str, _Topic]:
+    reader = open_reader(paths)
+    recs: dict[str, _Topic] = {}
+    try:
+        conns = [c for c in reader.connections if any(t.topic == c.topic for t in imap.topics)]
+        if not conns:  # rosbags reads every connection when given none
+            return recs
+        for t in imap.topics:
+            if not any(c.topic == t.topic for c in conns):
+                continue
+            recs[t.topic] = _Topic(t)
+            if t.msgtype not in reader.typestore.fielddefs:
+                reason = "its message type is not defined in the bag and rosbags does not know it"
+                if not skip:
+                    raise MmdsError(f"topic {t.topic}: {t.msgtype}: {reason}; use --skip-unknown to leave it out")
+                recs[t.topic].skipped = reason
+        try:
+            for c, t_recv, raw in reader.messages(connections=conns):
+                rec = recs[c.topic]
+                if progress:
+                    progress(1)
+                if rec.skipped:
+                    continue
+                try:
+                    msg = reader.deserialize(raw, c.msgtype)
+                except Exception as exc:  # noqa: BLE001 - a message that does not parse as its type
+                    err = MmdsError(f"topic {c.topic} ({c.msgtype}): message {len(rec.recv)} does not deserialise "
+                                    f"({type(exc).__name__}); the bag is corrupt or the type definition differs")
+                    if not skip:
+                        raise MmdsError(f"{err}; use --skip-unknown to leave the topic out") from None
+                    rec.skipped = str(err)
+                    continue
+                try:
+                    _decode_first_pass(rec, msg, int(t_recv))
+                except MmdsError as exc:
+                    if not skip:
+                        raise MmdsError(f"{exc}" if "--skip-unknown" in str(exc) else
+                                        f"{exc}; use --skip-unknown to leave the topic out") from None
+                    rec.skipped = str(exc)
+        except MmdsError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - rosbags' reader errors on a damaged file
+            raise _bag_error(paths, exc) from None
+    finally:
+        reader.close()
+    for topic, rec in list(recs.items()):
+        if rec.skipped:
+            skipped.append({"topic": topic, "type": rec.map.msgtype, "reason": rec.skipped})
+            del recs[topic]
+    return recs
+
+
+# ---- time base, episodes, frame times ------------------------------------------------------
+def _choose_time_base(recs: dict[str, _Topic], mode: str) -> str:
+    if mode != "auto":
+        return mode
+    return "header" if all(all(s > 0 for s in r.stamps) for r in recs.values()) else "receive"
+
+
+def _apply_time_base(recs: dict[str, _Topic], base: str) -> None:
+    for r in recs.values():
+        stamps, recv = np.asarray(r.stamps, np.int64), np.asarray(r.recv, np.int64)
+        if base == "header" and np.any(stamps <= 0):
+            raise MmdsError(f"topic {r.map.topic}: --time header, but its messages carry no header stamp "
+                            "(use --time receive or auto)")
+        r.times = stamps if base == "header" else recv
+        if r.map.family == "events":
+            ev = np.concatenate(r.events) if r.events else np.zeros(0, EVENT_DTYPE)
+            if base == "receive" and len(stamps):  # decoders give the header clock: shift to receive time
+                ev["t_ns"] += int(recv[0] - stamps[0])
+            r.events = [ev]
+
+
+def _continuous(recs: dict[str, _Topic]) -> list[_Topic]:
+    return [r for r in recs.values() if r.map.family in ("images", "lowdim")]
+
+
+def _sample_times(r: _Topic) -> np.ndarray:
+    return r.events[0]["t_ns"] if r.map.family == "events" else r.times
+
+
+def _segments(recs: dict[str, _Topic], split: str, gap_s: float) -> list[tuple[int, int]]:
+    streams = [r for r in recs.values() if r.map.family in ("images", "lowdim", "events")]
+    times = np.sort(np.concatenate([_sample_times(r) for r in streams])) if streams else np.zeros(0, np.int64)
+    if not len(times):
+        return []
+    if split == "gap":
+        return align.split_at_gaps(times, gap_s * 1e9)
+    return [(int(times[0]), int(times[-1]))]
+
+
+def _span(recs: dict[str, _Topic], seg: tuple[int, int]) -> tuple[int, int] | None:
+    """(t0, t_end) of an episode inside segment ``seg``: where every continuous stream has data."""
+    a, b = seg
+    cont = _continuous(recs)
+    if not cont:
+        ev = [(t := _sample_times(r))[(t >= a) & (t <= b)] for r in recs.values() if r.map.family == "events"]
+        ev = [e for e in ev if len(e)]
+        return (min(int(e.min()) for e in ev), max(int(e.max()) for e in ev)) if ev else None
+    firsts, lasts = [], []
+    for r in cont:
+        t = r.times[(r.times >= a) & (r.times <= b)]
+        if not len(t):
+            return None
+        firsts.append(int(t.min()))
+        lasts.append(int(t.max()))
+    t0, t_end = max(firsts), min(lasts)
+    return (t0, t_end) if t_end >= t0 else None
+
+
+# ---- the import -------------------------------------------------------------------------------
+def _resolve_map(cfg: ImportConfig, paths: list[Path]) -> tuple[ImportMap, dict[str, str], bool]:
+    reader = open_reader(paths)
+    try:
+        topics: dict[str, str] = {}
+        for c in reader.connections:
+            if topics.setdefault(c.topic, c.msgtype) != c.msgtype:
+                raise MmdsError(f"topic {c.topic} has type {topics[c.topic]} in one bag and {c.msgtype} in another")
+        known = set(reader.typestore.fielddefs)
+    finally:
+        reader.close()
+    imap = load_map(cfg.map, topics, cfg.skip_unknown) if cfg.map else auto_map(topics)
+    mapped = {t.topic for t in imap.topics} | {s["topic"] for s in imap.skipped}
+    imap.unmapped = [{"topic": t, "type": ty, "reason": "not in the map" if cfg.map else
+                      "not a message type mmds imports" if ty in known else
+                      "type not defined in the bag and unknown to rosbags"} for t, ty in sorted(topics.items())
+                     if t not in mapped]
+    if not imap.topics and not imap.skipped:
+        raise MmdsError(f"no topic of {', '.join(map(str, paths))} has a type mmds imports ("
+                        + "; ".join(f"{u['topic']}: {u['type']}, {u['reason']}" for u in imap.unmapped[:8])
+                        + "); see `mmds import --inspect`")
+    if cfg.split:
+        imap.split = cfg.split
+    if cfg.gap_s is not None:
+        imap.gap_s = cfg.gap_s
+    if imap.split not in ("bag", "gap"):
+        raise MmdsError(f"--split {imap.split!r}: choose bag or gap")
+    return imap, topics, cfg.map is None
+
+
+def _mmds_metadata(paths: list[Path]) -> dict | None:
+    """The ``mmds.episode`` record of an MCAP written by ``mmds collect`` (None for other bags)."""
+    from mcap.reader import make_reader
+
+    files = [p for q in paths for p in ([q] if q.suffix == ".mcap" else sorted(q.glob("*.mcap")) if q.is_dir() else [])]
+    for f in files:
+        with contextlib.suppress(Exception), open(f, "rb") as fh:
+            for m in make_reader(fh).iter_metadata():
+                if m.name == "mmds.episode":
+                    return {k: json.loads(v) if k in ("spec", "episode_index", "seed", "fps") else v
+                            for k, v in m.metadata.items()}
+    return None
+
+
+def _prepare_out(root: Path) -> bool:
+    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise MmdsError(f"output folder {root} is not empty: choose a new --out")
+    created = not root.exists()
+    layout.staging_dir(root).mkdir(parents=True, exist_ok=True)
+    return created
+
+
+def import_bags(cfg: ImportConfig, progress=None) -> dict:
+    """Import ``cfg.bags`` into ``cfg.out``; returns the summary (with the alignment report)."""
+    t_start = time.perf_counter()
+    if not cfg.bags:
+        raise MmdsError("give at least one bag")
+    if cfg.time not in TIME_BASES:
+        raise MmdsError(f"--time {cfg.time!r}: choose auto, header or receive")
+    if cfg.fps is not None and not cfg.fps > 0:
+        raise MmdsError(f"--fps must be positive, got {cfg.fps}")
+    if cfg.codec not in lerobot_io.CODECS:
+        raise MmdsError(f"unknown video codec {cfg.codec!r}: choose one of {', '.join(lerobot_io.CODECS)}")
+    paths = [Path(b) for b in cfg.bags]
+    imap, topics, automatic = _resolve_map(cfg, paths)
+    own = _mmds_metadata(paths)
+    root = Path(cfg.out)
+    groups = [[p] for p in paths] if imap.split == "bag" else [paths]
+    skipped: list[dict] = list(imap.skipped)
+    firsts = [_first_pass(g, imap, cfg.skip_unknown, skipped, progress) for g in groups]
+    if not any(firsts):
+        raise MmdsError("every mapped topic was left out: " + "; ".join(f"{s['topic']}: {s['reason']}"
+                                                                        for s in skipped))
+    fps = cfg.fps or _default_fps(firsts, own)
+    created = _prepare_out(root)
+    try:
+        return _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progress, t_start)
+    except BaseException:
+        gc.collect()
+        if created:
+            shutil.rmtree(root, ignore_errors=True)
+        else:
+            for p in list(root.iterdir()):
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
+        raise
+
+
+def _default_fps(firsts: list[dict[str, _Topic]], own: dict | None) -> float:
+    if own and own.get("fps"):
+        return float(own["fps"])
+    for recs in firsts:
+        for r in recs.values():
+            if r.map.family == "images" and len(r.recv) > 1:
+                rate = 1e9 / float(np.median(np.diff(np.sort(np.asarray(r.recv)))))
+                return round(rate, 3)
+    raise MmdsError("give --fps (the frame rate to align every stream to): there is no image stream to take it from")
+
+
+@dataclass
+class _Episode:
+    group: int
+    frame_t: np.ndarray
+    holds: dict[str, np.ndarray]  # image topic -> message index (bag order) per frame
+    lowdim: dict[str, np.ndarray]  # stream -> (K, D)
+    events: dict[str, tuple[np.ndarray, np.ndarray]]  # camera -> (events, frame index)
+    bag: str
+
+
+def _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progress, t_start) -> dict:
+    topics = [t for t in imap.topics if any(t.topic in recs for recs in firsts)]
+    report = {t.topic: {"topic": t.topic, "stream": t.stream, "type": t.msgtype, "messages": 0, "used": 0,
+                        "align": {"images": "hold", "events": "window", "lowdim": t.align}.get(t.family, "spec"),
+                        "errors_ns": [], "events": 0, "events_dropped": 0} for t in topics}
+    bases, episodes = [], []
+    for gi, recs in enumerate(firsts):
+        base = _choose_time_base(recs, cfg.time)
+        _apply_time_base(recs, base)
+        bases.append(base)
+        for name in [t.topic for t in topics]:
+            if name not in recs:
+                raise MmdsError(f"{', '.join(map(str, groups[gi]))} has no message on topic {name} (stream "
+                                f"{report[name]['stream']}): import that bag separately or leave the topic out")
+            report[name]["messages"] += len(recs[name].recv)
+        for seg in _segments(recs, imap.split, imap.gap_s):
+            span = _span(recs, seg)
+            if span is None:
+                continue
+            episodes.append(_plan_episode(gi, recs, span, fps, report, ", ".join(map(str, groups[gi]))))
+        for name, r in recs.items():
+            if r.map.family == "events":
+                report[name]["used"] += len(r.recv)
+                report[name]["events_dropped"] += len(r.events[0]) - int(0 if r.assigned is None else r.assigned.sum())
+    if not episodes:
+        raise MmdsError("no episode has data on every mapped stream at once (the streams' time ranges do not "
+                        "overlap: try --time receive, or map fewer topics)")
+    streams, features, spec = _describe(firsts, topics, fps, own, cfg)
+    task = cfg.task or (own["spec"]["env"].split(":", 1)[-1] if own else Path(cfg.bags[0]).stem)
+    depth_max = _depth_max(cfg, own)
+    sink = _Sink(root, fps, features, cfg.codec, depth_max, task, streams)
+    for gi, recs in enumerate(firsts):
+        eps = [e for e in episodes if e.group == gi]
+        if eps:
+            _second_pass(groups[gi], recs, eps, sink, progress)
+    rows = [_report_row(r) for r in report.values()]
+    meta = {"format": "mmds-dataset/1", "spec": spec, "formats": ["lerobot"], "config": cfg.to_dict() | {"seed": None},
+            "policy": None, "command": sys.argv, "versions": versions(), "features": sorted(features),
+            "import": {"bags": [str(p) for p in cfg.bags], "map": imap.to_dict(), "map_source":
+                       "by message type" if automatic else str(cfg.map), "time_base": sorted(set(bases)),
+                       "fps": fps, "streams": rows, "skipped": skipped, "unmapped": imap.unmapped}}
+    layout.commit(root, meta, True)
+    committed = layout.committed_episodes(root)
+    return {"out": str(root.resolve()), "episodes": len(committed), "frames": sum(e["frames"] for e in committed),
+            "events": sum(sum(e["events"].values()) for e in committed), "fps": fps, "time_base": sorted(set(bases)),
+            "map": imap.to_dict(), "map_source": meta["import"]["map_source"], "streams": rows, "skipped": skipped,
+            "unmapped": imap.unmapped,
+            "bytes": lerobot_io.dir_size(root), "seconds": round(time.perf_counter() - t_start, 2)}
+
+
+def _report_row(r: dict) -> dict:
+    row = {k: v for k, v in r.items() if k != "errors_ns"}
+    row["error"] = align.error_stats(np.concatenate(r["errors_ns"]) if r["errors_ns"] else np.zeros(0))
+    return row
+
+
+def _plan_episode(gi: int, recs: dict[str, _Topic], span: tuple[int, int], fps: float, report: dict,
+                  bag: str) -> _Episode:
+    frame_t = align.frame_times(span[0], span[1], fps, cover=not _continuous(recs))
+    tol = align.tolerance_ns(fps)
+    holds, lowdim, events, parts = {}, {}, {}, {}
+    for topic, r in recs.items():
+        fam, rep = r.map.family, report[topic]
+        if fam == "images":
+            order = np.argsort(r.times, kind="stable")
+            idx, age = align.hold(r.times[order], frame_t, tol)
+            holds[topic] = order[idx]
+            rep["used"] += len(np.unique(idx))
+            rep["errors_ns"].append(age)
+        elif fam == "lowdim":
+            order = np.argsort(r.times, kind="stable")
+            t, v = r.times[order], np.stack(r.values)[order]
+            if r.map.align == "hold":
+                idx, err = align.hold(t, frame_t, tol)
+                vals = v[np.maximum(idx, 0)]
+                rep["used"] += len(np.unique(idx))
+            else:
+                vals, err = align.interpolate(t, v, frame_t, tol)
+                rep["used"] += int(np.sum((t >= frame_t[0] - 1) & (t <= frame_t[-1] + 1)))
+            rep["errors_ns"].append(err)
+            parts.setdefault(r.map.stream, []).append(vals)
+        elif fam == "events":
+            ev = r.events[0]
+            fi = align.window(ev["t_ns"], frame_t, fps)
+            keep = fi >= 0
+            events[stream_name_of(r.map)] = (ev[keep], fi[keep])
+            r.assigned = keep if r.assigned is None else r.assigned | keep
+            rep["events"] += int(keep.sum())
+    for stream, vals in parts.items():
+        lowdim[stream] = np.concatenate(vals, axis=1)
+    return _Episode(gi, frame_t, holds, lowdim, events, bag)
+
+
+def stream_name_of(tm: TopicMap) -> str:
+    """The camera name of an image / events / camera_info stream (``images.front_depth`` -> ``front``)."""
+    name = tm.stream.split(".", 1)[1] if "." in tm.stream else stream_name(tm.topic)
+    return name[: -len("_depth")] if name.endswith("_depth") else name
+
+
+def _depth_max(cfg: ImportConfig, own: dict | None) -> float:
+    if cfg.depth_max:
+        return float(cfg.depth_max)
+    if own:
+        for s in own["spec"].get("streams", []):
+            if s["modality"] == "depth" and "max" in s.get("normaliser", {}):
+                return float(s["normaliser"]["max"])
+    return DEFAULT_DEPTH_MAX
+
+
+def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg: ImportConfig):
+    """(streams, LeRobot features, spec) from what pass 1 saw."""
+    recs = {k: v for f in firsts for k, v in f.items()}
+    for f in firsts[1:]:
+        for k, r in f.items():
+            if r.shape != firsts[0].get(k, r).shape:
+                raise MmdsError(f"topic {k}: images are {firsts[0][k].shape} in one bag and {r.shape} in another")
+    own_streams = {s["key"]: s for s in own["spec"]["streams"]} if own else {}
+    streams, cameras = [], {}
+    lowdim_names: dict[str, list[str]] = {}
+    for t in topics:
+        r, fam = recs[t.topic], t.family
+        if fam == "images":
+            cam = stream_name_of(t)
+            h, w = r.shape[:2]
+            cameras.setdefault(cam, {"name": cam, "id": -1, "height": h, "width": w, "topics": []})["topics"].append(
+                t.topic)
+            if r.kind == "rgb":
+                streams.append(StreamSpec(t.stream, "rgb", (h, w, 3), "uint8", "intensity (0-255)",
+                                          {"kind": "scale", "scale": 1 / 255}, cam))
+            elif r.kind == "depth":
+                dmax = _depth_max(cfg, own)
+                streams.append(StreamSpec(t.stream, "depth", (h, w), "float32", "m",
+                                          {"kind": "clip_scale", "min": 0.0, "max": dmax}, cam))
+            else:
+                streams.append(StreamSpec(t.stream, "segmentation", (h, w), "int32", "label", {"kind": "none"}, cam))
+        elif fam == "events":
+            cam = stream_name_of(t)
+            h, w = r.size
+            cameras.setdefault(cam, {"name": cam, "id": -1, "height": h, "width": w, "topics": []})["topics"].append(
+                t.topic)
+            streams.append(StreamSpec(t.stream, "events", (EVENT_BINS, h, w), "float32", "events (voxel)",
+                                      {"kind": "event_voxel", "bins": EVENT_BINS}, cam))
+        elif fam == "lowdim":
+            prefix = stream_name(t.topic)
+            names = r.names if sum(x.stream == t.stream for x in topics) == 1 else [f"{prefix}.{n}" for n in r.names]
+            lowdim_names.setdefault(t.stream, []).extend(names)
+    tf = {k: v for t in topics if t.family == "tf" for k, v in recs[t.topic].transforms.items()}
+    for t in topics:
+        if t.family == "camera_info":
+            info = recs[t.topic].info
+            cam = cameras.setdefault(stream_name_of(t), {"name": stream_name_of(t), "id": -1, "height": info["height"],
+                                                         "width": info["width"], "topics": []})
+            cam.update({k: v for k, v in info.items() if k not in ("height", "width")}, camera_info_topic=t.topic)
+            for pair, pose in tf.items():
+                if pair.endswith("->" + info["frame_id"]) and info["frame_id"]:
+                    cam["T_parent_camera"] = {"parent": pair.split("->")[0], "xyz_qxyzw": pose}
+    action_dim = 0
+    for stream, names in lowdim_names.items():
+        if own_streams.get(stream, {}).get("names") and len(own_streams[stream]["names"]) == len(names):
+            names = own_streams[stream]["names"]
+        if stream == "action":
+            action_dim = len(names)
+        elif stream in ("state", "physics"):
+            streams.append(StreamSpec(stream, stream, (len(names),), "float32" if stream == "state" else "float64",
+                                      own_streams.get(stream, {}).get("unit", "message units"), {"kind": "none"},
+                                      None, names))
+    if own_streams:  # a bag mmds wrote: its streams in the collection's order
+        order = list(own_streams)
+        streams.sort(key=lambda st: order.index(st.key) if st.key in order else len(order))
+    features = lerobot_features(streams, max(action_dim, 1))
+    if not action_dim:
+        del features["action"]
+    elif not own:  # mmds' own bags keep collect's action[i] names
+        features["action"]["names"] = lowdim_names["action"]
+    if "reward" not in lowdim_names:
+        del features["next.reward"]
+    features["t_ns"] = {"dtype": "int64", "shape": (1,), "names": None}
+    if own:
+        spec = {k: v for k, v in own["spec"].items() if k not in ("streams", "fps")}
+    else:
+        spec = {"env": f"ros:{Path(cfg.bags[0]).name}", "condition": {"name": "real"}, "profile": "real",
+                "cameras": list(cameras.values()), "tf": tf,
+                "action": {"shape": [action_dim], "names": lowdim_names.get("action")} if action_dim else None,
+                "events": {"representation": "voxel", "bins": EVENT_BINS} if any(s.modality == "events"
+                                                                                 for s in streams) else None}
+    spec.update(streams=[s.to_dict() for s in streams], fps=fps, lerobot_fps=lerobot_io.lerobot_fps(fps),
+                source="ros", modalities=sorted({s.modality for s in streams}))
+    spec["depth_encoding"] = {"codec": "hevc", "pix_fmt": "gray12le", "lossless": True, "depth_min": 0.0,
+                              "depth_max": _depth_max(cfg, own), "use_log": False}
+    return streams, features, spec
+
+
+# ---- pass 2 and writing -----------------------------------------------------------------------
+class _Sink:
+    """Writes planned episodes frame by frame into staging, then renames each when complete."""
+
+    def __init__(self, root: Path, fps: float, features: dict, codec: str, depth_max: float, task: str,
+                 streams: list[StreamSpec]):
+        self.root, self.fps, self.features, self.codec, self.depth_max = root, fps, features, codec, depth_max
+        self.task, self.streams = task, streams
+        self.index = 0
+
+    def write(self, ep: _Episode, images) -> None:
+        """``images(k)`` -> {topic: array} for frame ``k`` of ``ep`` (called in order)."""
+        name = layout.episode_name(self.index)
+        partial = layout.staging_dir(self.root) / f"{name}.partial"
+        partial.mkdir(parents=True)
+        lr = FastEpisodeDataset(partial / "lerobot", self.fps, self.features, self.codec, self.depth_max,
+                                robot_type="ros")
+        try:
+            n = len(ep.frame_t)
+            for k in range(n):
+                obs = {key: arr for key, arr in images(k).items()}
+                for stream, dtype in (("state", np.float32), ("physics", np.float64)):
+                    if stream in ep.lowdim:
+                        obs[stream] = ep.lowdim[stream][k].astype(dtype)
+                action = ep.lowdim["action"][k] if "action" in ep.lowdim else np.zeros(0)
+                reward = float(ep.lowdim["reward"][k][0]) if "reward" in ep.lowdim else 0.0
+                frame = to_frame(obs, action, reward, k == n - 1, self.features, self.task)
+                frame["t_ns"] = np.array([ep.frame_t[k]], np.int64)
+                lr.add(frame)
+            lr.close()
+        except BaseException:
+            lr.abort()
+            raise
+        counts = {}
+        for cam, (ev, fi) in ep.events.items():
+            order = np.argsort(fi, kind="stable")
+            ev, fi = ev[order], fi[order]
+            write_events(partial / "events" / f"{cam}.parquet", np.split(ev, np.searchsorted(fi, np.arange(1, n))))
+            counts[cam] = int(len(ev))
+        record = {"episode_index": self.index, "seed": None, "frames": int(n), "t_ns_first": int(ep.frame_t[0]),
+                  "t_ns_last": int(ep.frame_t[-1]), "event_cameras": sorted(ep.events), "mcap": False,
+                  "events": counts, "bag": ep.bag, "bytes": lerobot_io.dir_size(partial)}
+        layout.write_json_atomic(partial / "episode.json", record)
+        lerobot_io.fsync_tree(partial)
+        os.replace(partial, partial.with_name(name))
+        self.index += 1
+
+
+def _second_pass(paths: list[Path], recs: dict[str, _Topic], episodes: list[_Episode], sink: _Sink, progress) -> None:
+    """Decode the shown images in bag order and write each episode as its frames complete."""
+    image_topics = [t for t, r in recs.items() if r.map.family == "images"]
+    need: dict[str, set[int]] = {t: set() for t in image_topics}
+    for ep in episodes:
+        for t in image_topics:
+            need[t].update(int(i) for i in ep.holds[t])
+    if not image_topics:
+        for ep in episodes:
+            sink.write(ep, lambda k: {})
+        return
+    last_use: dict[tuple[str, int], tuple[int, int]] = {}  # image -> (episode, frame) of its last showing
+    for e, ep in enumerate(episodes):
+        for t in image_topics:
+            for k, i in enumerate(ep.holds[t]):
+                last_use[(t, int(i))] = (e, k)
+    reader = open_reader(paths)
+    cache: dict[tuple[str, int], np.ndarray] = {}
+    try:
+        conns = [c for c in reader.connections if c.topic in need]
+        stream = _decoded_images(reader, paths, conns, recs, need, progress)
+        for e, ep in enumerate(episodes):
+            def images(k, e=e, ep=ep):
+                out = {}
+                for t in image_topics:
+                    key = (t, int(ep.holds[t][k]))
+                    while key not in cache:  # decode ahead (bag order) until this frame's image is in
+                        topic, i, arr = next(stream)
+                        cache[(topic, i)] = arr
+                    out[recs[t].map.stream] = cache[key]
+                    if last_use[key] == (e, k):
+                        del cache[key]
+                return out
+
+            sink.write(ep, images)
+    finally:
+        reader.close()
+
+
+def _decoded_images(reader, paths, conns, recs, need, progress):
+    counters = {c.topic: -1 for c in conns}
+    try:
+        for c, _t, raw in reader.messages(connections=conns):
+            counters[c.topic] += 1
+            i = counters[c.topic]
+            if progress:
+                progress(1)
+            if i not in need[c.topic]:
+                continue
+            tm = recs[c.topic].map
+            kind, arr = _image(tm, reader.deserialize(raw, c.msgtype))
+            if arr.shape != recs[c.topic].shape:
+                raise MmdsError(f"topic {c.topic}: image {i} is {arr.shape}, the first was {recs[c.topic].shape}")
+            yield c.topic, i, arr
+    except MmdsError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        raise _bag_error(paths, exc) from None
