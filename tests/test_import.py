@@ -233,6 +233,27 @@ def test_written_bag_aligns_every_stream_and_splits_at_the_gap(tmp_path):
     assert s2["episodes"] == 1 and held > 1500  # the 2.9 s image still shown near 4.8 s
 
 
+def test_killed_import_reads_as_incomplete_and_a_rerun_replaces_it(tmp_path):
+    import signal
+    import time
+
+    bag, out = tmp_path / "bag", tmp_path / "ds"
+    _write_bag(bag, bursts=((1.0, 2.0),))
+    p = subprocess.Popen([sys.executable, "-m", "mmds", "import", str(bag), "--fps", "5", "--out", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (out / ".mmds" / "import.json").is_file() and p.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert not (out / "meta" / "mmds.json").exists()  # killed before its commit (lerobot takes seconds to load)
+    r = _mmds("info", out)
+    assert r.returncode == 2 and "holds an interrupted import" in r.stderr
+    assert not validate(out).ok
+    s = import_bags(ImportConfig(bags=(str(bag),), out=str(out), fps=5))
+    assert s["episodes"] == 1 and validate(out).ok
+
+
 def test_map_file_chooses_streams_and_bad_maps_are_refused(tmp_path):
     bag = tmp_path / "bag"
     _write_bag(bag, bursts=((1.0, 2.0),))

@@ -13,6 +13,9 @@ def dataset_info(root: str | Path) -> dict:
     root = Path(root)
     meta = layout.read_mmds_json(root)
     if meta is None:
+        if (layout.state_dir(root) / "import.json").is_file():
+            raise MmdsError(f"{root} holds an interrupted import (no committed dataset): run the same `mmds import` "
+                            "again (it replaces the folder)")
         if layout.finished_staged(root) or (layout.state_dir(root) / "collect.json").is_file():
             raise MmdsError(f"{root} holds an interrupted collection with no committed episode yet: "
                             "run `mmds collect --resume` (same options) or `mmds validate --repair`")

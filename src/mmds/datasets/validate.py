@@ -65,6 +65,10 @@ def validate(root: str | Path) -> Report:
                             "run `mmds collect --resume` or `mmds validate --repair`")
     if partial:
         rep.warnings.append(f"{len(partial)} partial episodes from an interrupted run will be discarded")
+    if meta is None and (layout.state_dir(root) / "import.json").is_file():
+        rep.bad(None, "no meta/mmds.json: an interrupted `mmds import` (run the same import again: it replaces the "
+                      "folder)")
+        return rep
     if meta is None:
         rep.bad(None, "no meta/mmds.json: not a committed mmds dataset (interrupted before its first commit? "
                       "run `mmds collect --resume` or `mmds validate --repair`)")

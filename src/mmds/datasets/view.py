@@ -49,6 +49,7 @@ def episode_frames(root: Path, episode: int) -> tuple[list[dict], list[StreamSpe
                 obs[s.key] = event_frame(ev[fi == i], s.shape[-2], s.shape[-1])
         frames.append(obs)
         times.append(float(item["t_ns"].item()) * 1e-9 if "t_ns" in item else float(item["timestamp"]))
+    times = [t - times[0] for t in times]  # seconds since the episode's first frame (bags: epoch times)
     shown = [s if s.modality != "events" else StreamSpec(s.key, "events", (2, *s.shape[-2:]), "float32", s.unit,
                                                          s.normaliser, s.camera) for s in streams]
     return frames, [s for s in shown if s.key in frames[0]], times

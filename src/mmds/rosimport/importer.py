@@ -14,9 +14,10 @@ timeline with ``split: gap``):
    written as soon as its images are in, so memory holds a few images, not the bag.
 
 Episodes are staged and committed as ``collect`` does (:mod:`mmds.datasets.layout`): until the
-final commit the folder has no ``meta/mmds.json`` and reads as incomplete; on an error the
-output folder is removed. The alignment report (per stream: samples, used, error mean / max in
-ms, events dropped) goes into ``meta/mmds.json`` under ``import`` and is returned.
+final commit the folder has no ``meta/mmds.json`` and reads as incomplete (``.mmds/import.json``
+marks it; importing into it again replaces it); on an error the output folder is removed. The
+alignment report (per stream: samples, used, error mean / max in ms, events dropped) goes into
+``meta/mmds.json`` under ``import`` and is returned.
 """
 
 from __future__ import annotations
@@ -292,11 +293,16 @@ def _mmds_metadata(paths: list[Path]) -> dict | None:
     return None
 
 
-def _prepare_out(root: Path) -> bool:
+def _prepare_out(root: Path, cfg: ImportConfig) -> bool:
+    """Make ``root`` ready (an interrupted import there, with no committed dataset, is replaced)."""
+    interrupted = (layout.state_dir(root) / "import.json").is_file() and layout.read_mmds_json(root) is None
+    if interrupted:
+        shutil.rmtree(root)
     if root.exists() and (not root.is_dir() or any(root.iterdir())):
         raise MmdsError(f"output folder {root} is not empty: choose a new --out")
     created = not root.exists()
     layout.staging_dir(root).mkdir(parents=True, exist_ok=True)
+    layout.write_json_atomic(layout.state_dir(root) / "import.json", {"config": cfg.to_dict(), "command": sys.argv})
     return created
 
 
@@ -322,7 +328,7 @@ def import_bags(cfg: ImportConfig, progress=None) -> dict:
         raise MmdsError("every mapped topic was left out: " + "; ".join(f"{s['topic']}: {s['reason']}"
                                                                         for s in skipped))
     fps = cfg.fps or _default_fps(firsts, own)
-    created = _prepare_out(root)
+    created = _prepare_out(root, cfg)
     try:
         return _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progress, t_start)
     except BaseException:
