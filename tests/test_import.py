@@ -156,7 +156,9 @@ def _write_bag(path: Path, bursts=((1.0, 3.0), (5.0, 6.0)), bad_image: tuple[int
             ("/cam/color/image_raw", "sensor_msgs/msg/Image"), ("/cam/depth/image_raw", "sensor_msgs/msg/Image"),
             ("/cam2/image/compressed", "sensor_msgs/msg/CompressedImage"),
             ("/cam/color/camera_info", "sensor_msgs/msg/CameraInfo"), ("/joint_states", "sensor_msgs/msg/JointState"),
-            ("/cmd_vel", "geometry_msgs/msg/Twist"), ("/tf_static", "tf2_msgs/msg/TFMessage"))}
+            ("/cmd_vel", "geometry_msgs/msg/Twist"), ("/tf_static", "tf2_msgs/msg/TFMessage"),
+            ("/cam3/depth/image_raw/compressedDepth", "sensor_msgs/msg/CompressedImage"),
+            ("/prophesee/events", "prophesee_event_msgs/msg/EventArray"))}
         msgs = []
         for n, (a, b) in enumerate(bursts):
             for j in range(int(round((b - a) * 10))):
@@ -174,6 +176,15 @@ def _write_bag(path: Path, bursts=((1.0, 3.0), (5.0, 6.0)), bad_image: tuple[int
                 PILImage.fromarray(np.full((H, W, 3), 200 - 5 * j, np.uint8)).save(buf, format="PNG")
                 msgs.append((t, "/cam2/image/compressed", T["sensor_msgs/msg/CompressedImage"](
                     header=hdr(t), format="png", data=np.frombuffer(buf.getvalue(), np.uint8))))
+                buf = io.BytesIO()  # compressedDepth: 12-byte header (format, quantisation), then a 16-bit PNG
+                PILImage.fromarray(np.full((H, W), 700 + 50 * j, np.uint16)).save(buf, format="PNG")
+                msgs.append((t, "/cam3/depth/image_raw/compressedDepth", T["sensor_msgs/msg/CompressedImage"](
+                    header=hdr(t), format="16UC1; compressedDepth png",
+                    data=np.frombuffer(bytes(12) + buf.getvalue(), np.uint8))))
+                ev = [T["prophesee_event_msgs/msg/Event"](x=j, y=i, ts=hdr(t - 0.05 + 0.02 * i).stamp, polarity=i % 2)
+                      for i in range(3)]  # three events in the 50 ms before the message
+                msgs.append((t, "/prophesee/events", T["prophesee_event_msgs/msg/EventArray"](
+                    header=hdr(t), height=H, width=W, events=ev)))
                 roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
                                                             do_rectify=False)
                 msgs.append((t, "/cam/color/camera_info", T["sensor_msgs/msg/CameraInfo"](
@@ -221,9 +232,23 @@ def test_written_bag_aligns_every_stream_and_splits_at_the_gap(tmp_path):
         assert abs(float(item["observation.images.cam"].mean()) * 255 - 10 * j) < 2.0
         assert abs(float(item["observation.images.cam2"].mean()) * 255 - (200 - 5 * j)) < 2.0
         np.testing.assert_allclose(item["observation.images.cam_depth"].numpy(), (500 + 100 * j) / 1000, atol=2e-3)
+        np.testing.assert_allclose(item["observation.images.cam3_depth"].numpy(), (700 + 50 * j) / 1000, atol=2e-3)
         np.testing.assert_allclose(item["observation.state"].numpy()[0], 2 * (ep_start + 0.2 * k), rtol=1e-6)
         assert float(item["action"][0]) == k and float(item["action"][5]) == 0.5
         assert bool(item["next.done"]) == (k == meta["episodes"][int(item["episode_index"])]["frames"] - 1)
+    # prophesee events: every event inside (t_0 - 1/fps, t_end] of an episode kept, in its frame's window
+    sent = np.array([round((a + 0.1 * j - 0.05 + 0.02 * i) * 1e9) for a, b in ((1.0, 3.0), (5.0, 6.0))
+                     for j in range(int(round((b - a) * 10))) for i in range(3)])
+    kept = 0
+    for e, ep in enumerate(meta["episodes"]):
+        ev, fi = read_events(sidecar_path(out, "prophesee", e))
+        t = ep["t_ns_first"] + np.round(np.arange(ep["frames"]) * 2e8).astype(np.int64)
+        inside = sent[(sent > ep["t_ns_first"] - 2e8) & (sent <= ep["t_ns_last"])]
+        assert np.array_equal(np.sort(ev["t_ns"]), inside) and np.all(ev["t_ns"] <= t[fi])
+        assert np.all(ev["t_ns"] > t[fi] - 2e8) and set(np.unique(ev["p"])) == {-1, 1}
+        kept += len(ev)
+    assert (rows["/prophesee/events"]["events"], rows["/prophesee/events"]["events_dropped"]) == (kept,
+                                                                                                  len(sent) - kept)
     cam = next(c for c in meta["spec"]["cameras"] if c["name"] == "cam")
     assert cam["K"][0][0] == 30.0 and cam["T_parent_camera"]["xyz_qxyzw"][:3] == [0.1, 0.0, 1.0]
     assert meta["import"]["map_source"] == "by message type" and validate(out).ok
