@@ -53,3 +53,15 @@ def evt3_reference(payloads: list[bytes]) -> np.ndarray:
             elif kind == 0x8:
                 t_high = v
     return np.array(out, np.int64)
+
+
+def bag_messages(bag):
+    """(connection, receive time, deserialised message) of every message of a bag."""
+    from mmds.rosimport.inspect import open_reader
+
+    reader = open_reader([bag])
+    try:
+        for c, t, raw in reader.messages():
+            yield c, t, reader.deserialize(raw, c.msgtype)
+    finally:
+        reader.close()

@@ -18,8 +18,7 @@ from mmds.datasets.validate import validate
 from mmds.errors import MmdsError
 from mmds.rosimport import align
 from mmds.rosimport.importer import ImportConfig, import_bags
-from mmds.rosimport.inspect import open_reader
-from mmds_testutil import evt3_reference, find_testdata
+from mmds_testutil import bag_messages, evt3_reference, find_testdata
 
 DATA = find_testdata()
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared/testdata not found (set MMDS_TESTDATA)")
@@ -28,15 +27,6 @@ needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared/testdata not f
 def _mmds(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "mmds", *map(str, args)], capture_output=True, text=True,
                           timeout=timeout, env=dict(os.environ, COLUMNS="200"))
-
-
-def _messages(bag):
-    reader = open_reader([bag])
-    try:
-        for c, t, raw in reader.messages():
-            yield c, t, reader.deserialize(raw, c.msgtype)
-    finally:
-        reader.close()
 
 
 # ---- alignment maths ----------------------------------------------------------------------
@@ -67,7 +57,7 @@ def test_evt3_bag_imports_from_the_cli_with_the_independent_decoders_events(tmp_
     assert "mapped by message type: /event_camera/events -> events.event_camera" in r.stdout
     assert "343474" in r.stdout and "window" in r.stdout
     payloads, stamp0 = [], None
-    for _, _, msg in _messages(DATA / "evt3_ros1.bag"):
+    for _, _, msg in bag_messages(DATA / "evt3_ros1.bag"):
         payloads.append(bytes(msg.events))
         stamp0 = stamp0 or msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
     ref = evt3_reference(payloads)
@@ -96,7 +86,7 @@ def test_libcaer_bag_imports_with_every_event_across_the_rollover(tmp_path):
     import struct
 
     ref = []
-    for _, _, msg in _messages(DATA / "libcaer_ros2"):
+    for _, _, msg in bag_messages(DATA / "libcaer_ros2"):
         for data, ts in struct.iter_unpack("<II", bytes(msg.events)):
             if data & 1:
                 ref.append(msg.time_base + 1000 * ts)
@@ -121,7 +111,7 @@ def test_sensor_msgs_mcap_bag_dummy_images_are_refused_or_left_out(tmp_path):
     assert "needs 921600 bytes, the message has 30" in left["/test/sensor_msgs/image"]
     assert "/test/sensor_msgs/compressed_image" in left
     meta = json.loads((tmp_path / "a" / "meta" / "mmds.json").read_text())
-    info = next(m for c, _, m in _messages(bag) if c.topic == "/test/sensor_msgs/camera_info")
+    info = next(m for c, _, m in bag_messages(bag) if c.topic == "/test/sensor_msgs/camera_info")
     cam = next(c for c in meta["spec"]["cameras"] if c.get("camera_info_topic") == "/test/sensor_msgs/camera_info")
     np.testing.assert_allclose(cam["K"], np.asarray(info.k).reshape(3, 3))
     assert (cam["height"], cam["width"]) == (480, 640) and cam["D"] == [float(x) for x in info.d]

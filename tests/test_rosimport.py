@@ -13,26 +13,17 @@ import yaml
 from mmds.errors import MmdsError
 from mmds.rosimport import decode
 from mmds.rosimport.events import PacketDecoder
-from mmds.rosimport.inspect import inspect_bags, open_reader
+from mmds.rosimport.inspect import inspect_bags
 from mmds.rosimport.msgtypes import base_typestore
-from mmds_testutil import evt3_reference, find_testdata
+from mmds_testutil import bag_messages, evt3_reference, find_testdata
 
 DATA = find_testdata()
 pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared/testdata not found (set MMDS_TESTDATA)")
 
 
-def _packets(bag):
-    reader = open_reader([bag])
-    try:
-        for c, t, raw in reader.messages():
-            yield c, t, reader.deserialize(raw, c.msgtype)
-    finally:
-        reader.close()
-
-
 def test_evt3_packets_match_an_independent_decoder():
     dec, events, payloads = PacketDecoder("/event_camera/events"), [], []
-    for _, _, msg in _packets(DATA / "evt3_ros1.bag"):
+    for _, _, msg in bag_messages(DATA / "evt3_ros1.bag"):
         payloads.append(bytes(msg.events))
         events.append(dec.decode(msg))
     ev = np.concatenate(events)
@@ -47,7 +38,7 @@ def test_evt3_packets_match_an_independent_decoder():
 
 def test_libcaer_packets_match_an_independent_decoder():
     dec, ev, ref = PacketDecoder("/event_camera/events"), [], []
-    for _, _, msg in _packets(DATA / "libcaer_ros2"):
+    for _, _, msg in bag_messages(DATA / "libcaer_ros2"):
         ev.append(dec.decode(msg))
         for data, ts in struct.iter_unpack("<II", bytes(msg.events)):
             if data & 1:
@@ -86,7 +77,7 @@ def test_images_and_camera_info():
         decode.image("/c", msg("yuv422", rgb, 15))
     # the ROS 2 MCAP bag: CameraInfo into the spec; its dummy 30-byte 640x480 image is refused clearly
     seen = set()
-    for c, _, m2 in _packets(DATA / "sensor_msgs_ros2_mcap"):
+    for c, _, m2 in bag_messages(DATA / "sensor_msgs_ros2_mcap"):
         if c.msgtype == "sensor_msgs/msg/CameraInfo":
             info = decode.camera_info(m2)
             assert np.asarray(info["K"]).shape == (3, 3) and isinstance(info["distortion_model"], str)

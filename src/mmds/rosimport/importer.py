@@ -476,8 +476,12 @@ def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg:
     recs = {k: v for f in firsts for k, v in f.items()}
     for f in firsts[1:]:
         for k, r in f.items():
-            if r.shape != firsts[0].get(k, r).shape:
-                raise MmdsError(f"topic {k}: images are {firsts[0][k].shape} in one bag and {r.shape} in another")
+            ref = firsts[0].get(k, r)
+            if r.shape != ref.shape:
+                raise MmdsError(f"topic {k}: images are {ref.shape} in one bag and {r.shape} in another")
+            if r.names != ref.names:
+                raise MmdsError(f"topic {k}: values {ref.names} in one bag and {r.names} in another: import the "
+                                "bags separately")
     own_streams = {s["key"]: s for s in own["spec"]["streams"]} if own else {}
     streams, cameras = [], {}
     lowdim_names: dict[str, list[str]] = {}
