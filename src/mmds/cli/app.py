@@ -426,18 +426,18 @@ def import_(
     map_file: Annotated[str, typer.Option("--map", help="Map file (topic -> stream), YAML; default: map by "
                                           "message type.")] = "",
     fps: Annotated[float, typer.Option(help="Frame rate every stream is aligned to (default: the first image "
-                                       "topic's rate).")] = 0.0,
+                                       "topic's rate).", show_default=False)] = 0.0,
     out_dir: Annotated[str, typer.Option("--out", help="New dataset folder.")] = "",
     split: Annotated[str, typer.Option(help="Episodes: bag (one per bag) or gap (all bags as one timeline, cut "
                                        "at time gaps). Default: the map's, else bag.")] = "",
     gap: Annotated[float, typer.Option("--gap", help="With --split gap: seconds without messages that end an "
-                                       "episode (default 1.0).")] = 0.0,
+                                       "episode (default: the map's, else 1.0).", show_default=False)] = 0.0,
     time_base: Annotated[str, typer.Option("--time", help="auto (header stamps when every message has one), "
                                            "header or receive.")] = "auto",
     skip_unknown: Annotated[bool, typer.Option("--skip-unknown", help="Leave out (and list) topics of unknown "
                                                "types or encodings, or that do not decode.")] = False,
-    depth_max: Annotated[float, typer.Option("--depth-max", help="Depth video range in metres (deeper clips).")]
-    = 0.0,
+    depth_max: Annotated[float, typer.Option("--depth-max", help="Depth video range in metres, deeper clips "
+                                             "(default 10, or an mmds MCAP's own).", show_default=False)] = 0.0,
     codec: Annotated[str, typer.Option(help="RGB video codec: h264, libsvtav1 or hevc.")] = "h264",
     task: Annotated[str, typer.Option(help="LeRobot task string (default: the bag's name).")] = "",
 ) -> None:
