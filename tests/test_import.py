@@ -281,9 +281,17 @@ def test_map_file_chooses_streams_and_bad_maps_are_refused(tmp_path):
     m["streams"]["/cam2/image/compressed"]["stream"] = None  # left out
     m["streams"]["/joint_states"]["align"] = "hold"
     (tmp_path / "map.yaml").write_text(yaml.safe_dump(m))
-    s = import_bags(ImportConfig(bags=(str(bag),), out=str(tmp_path / "ds"), map=str(tmp_path / "map.yaml"), fps=5))
-    feats = set(lerobot_io.open_dataset(tmp_path / "ds").meta.features)
+    s = import_bags(ImportConfig(bags=(str(bag),), out=str(tmp_path / "ds"), map=str(tmp_path / "map.yaml"), fps=5,
+                                 size=(48, 64)))
+    ds = lerobot_io.open_dataset(tmp_path / "ds")
+    feats = ds.meta.features
     assert "observation.images.front" in feats and "observation.images.cam2" not in feats
+    assert tuple(feats["observation.images.front"]["shape"][:2]) == (48, 64)  # --size: twice 24 x 32
+    assert abs(float(ds[1]["observation.images.front"].mean()) * 255 - 20) < 2.0  # image 2, still its value
+    cam = next(c for c in json.loads((tmp_path / "ds" / "meta" / "mmds.json").read_text())["spec"]["cameras"]
+               if c.get("camera_info_topic"))
+    np.testing.assert_allclose(cam["K"], [[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])  # (c + 0.5) 2 - 0.5
+    assert cam["original"]["width"] == 32
     assert {r["topic"]: r for r in s["streams"]}["/joint_states"]["align"] == "hold"
     for change, msg in (({"/nope": {"stream": "state"}}, "topic /nope is not in the bag"),
                         ({"/cmd_vel": {"stream": "images.x"}}, "cannot become stream 'images.x'"),
@@ -294,6 +302,9 @@ def test_map_file_chooses_streams_and_bad_maps_are_refused(tmp_path):
             with pytest.raises(MmdsError, match=msg):
                 import_bags(ImportConfig(bags=(str(bag),), out=str(tmp_path / "x"), map=str(bad), fps=5))
             assert not (tmp_path / "x").exists()
+    with pytest.raises(MmdsError, match="the video encoder refused the images .*choose another --size"):
+        import_bags(ImportConfig(bags=(str(bag),), out=str(tmp_path / "tiny"), fps=5, size=(12, 16)))
+    assert not (tmp_path / "tiny").exists()
 
 
 def test_failed_import_leaves_nothing_and_errors_are_one_line(tmp_path):

@@ -440,6 +440,8 @@ def import_(
                                              "(default 10, or an mmds MCAP's own).", show_default=False)] = 0.0,
     codec: Annotated[str, typer.Option(help="RGB video codec: h264, libsvtav1 or hevc.")] = "h264",
     task: Annotated[str, typer.Option(help="LeRobot task string (default: the bag's name).")] = "",
+    size: Annotated[str, typer.Option(help="Resize images to N x N or WxH pixels (camera intrinsics scaled; "
+                                      "events keep the sensor's resolution). Default: as recorded.")] = "",
 ) -> None:
     """Turn ROS bags into mmds datasets (LeRobot v3 + event sidecar), aligned to one frame rate."""
     from mmds.rosimport.inspect import inspect_bags, starter_map, write_map
@@ -463,7 +465,7 @@ def import_(
         raise MmdsError("give --out DIR (a new folder for the dataset), or --inspect to only list the topics")
     cfg = ImportConfig(bags=tuple(bags), out=out_dir, map=map_file or None, fps=fps or None, split=split or None,
                        gap_s=gap or None, time=time_base, skip_unknown=skip_unknown, depth_max=depth_max or None,
-                       codec=codec, task=task or None)
+                       codec=codec, task=task or None, size=_image_size(size) if size else None)
     with LazyBar(None, "messages", "importing", console) as advance:
         s = import_bags(cfg, progress=advance)
     if s["map_source"] == "by message type":
@@ -488,6 +490,17 @@ def import_(
     out.print(f"[bold green]imported[/] {s['episodes']} episodes, {s['frames']} frames, {s['events']} events, "
               f"{s['bytes'] / 2**20:.1f} MiB in {s['seconds']:.1f} s")
     out.print(f"dataset: {s['out']}")
+
+
+def _image_size(value: str) -> tuple[int, int]:
+    """``84`` -> (84, 84); ``128x96`` (width x height) -> (96, 128)."""
+    try:
+        parts = [int(v) for v in value.lower().split("x")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2) or min(parts) < 1:
+        raise MmdsError(f"--size {value!r}: expected N or WxH in pixels, e.g. 84 or 128x96")
+    return (parts[0], parts[0]) if len(parts) == 1 else (parts[1], parts[0])
 
 
 def _frames(value: str) -> int:

@@ -150,3 +150,32 @@ def transforms(msg) -> dict[str, list[float]]:
     """``tf2_msgs/TFMessage`` -> {"parent->child": [x, y, z, qx, qy, qz, qw]}."""
     return {f"{t.header.frame_id}->{t.child_frame_id}": _xyz(t.transform.translation) + _xyzw(t.transform.rotation)
             for t in msg.transforms}
+
+
+def resize(kind: str, arr: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """An image at ``hw = (height, width)``: RGB with Pillow's antialiased bilinear filter; depth and
+    segmentation by nearest pixel (no blending of invalid zeros or labels)."""
+    h, w = hw
+    if arr.shape[:2] == (h, w):
+        return arr
+    if kind == "rgb":
+        from PIL import Image
+
+        return np.asarray(Image.fromarray(arr).resize((w, h), Image.Resampling.BILINEAR))
+    rows = ((np.arange(h) + 0.5) * arr.shape[0] / h).astype(np.int64)
+    cols = ((np.arange(w) + 0.5) * arr.shape[1] / w).astype(np.int64)
+    return np.ascontiguousarray(arr[rows][:, cols])
+
+
+def scale_camera_info(info: dict, hw: tuple[int, int]) -> dict:
+    """Camera info for the image resized to ``hw``: K and P rows scaled about pixel centres."""
+    sy, sx = hw[0] / info["height"], hw[1] / info["width"]
+    out = dict(info, height=hw[0], width=hw[1], original={k: info[k] for k in ("height", "width", "K", "P")})
+    for key in ("K", "P"):
+        m = np.asarray(info[key], float).copy()
+        m[0, :3] *= sx
+        m[1, :3] *= sy
+        m[0, 2] += (sx - 1) / 2  # (c + 0.5) * s - 0.5
+        m[1, 2] += (sy - 1) / 2
+        out[key] = m.tolist()
+    return out

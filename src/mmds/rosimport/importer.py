@@ -68,6 +68,7 @@ class ImportConfig:
     depth_max: float | None = None
     codec: str = "h264"
     task: str | None = None
+    size: tuple[int, int] | None = None  # (height, width) images are resized to; None: as recorded
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -81,7 +82,8 @@ class _Topic:
     stamps: list[int] = field(default_factory=list)
     recv: list[int] = field(default_factory=list)
     kind: str | None = None  # images: rgb | depth | segmentation
-    shape: tuple[int, ...] | None = None
+    shape: tuple[int, ...] | None = None  # as decoded
+    resize: tuple[int, int] | None = None  # (height, width) written
     values: list[np.ndarray] = field(default_factory=list)
     names: list[str] | None = None
     decoder: PacketDecoder | None = None
@@ -92,6 +94,10 @@ class _Topic:
     skipped: str | None = None
     times: np.ndarray | None = None  # chosen time base, per message (bag order)
     assigned: np.ndarray | None = None  # events: which belong to some episode
+
+    @property
+    def out_shape(self) -> tuple[int, ...]:
+        return (*self.resize, *self.shape[2:]) if self.resize else self.shape
 
 
 # ---- pass 1 ---------------------------------------------------------------------------------
@@ -328,6 +334,12 @@ def import_bags(cfg: ImportConfig, progress=None) -> dict:
         raise MmdsError("every mapped topic was left out: " + "; ".join(f"{s['topic']}: {s['reason']}"
                                                                         for s in skipped))
     fps = cfg.fps or _default_fps(firsts, own)
+    if cfg.size is not None:
+        if len(cfg.size) != 2 or min(cfg.size) < 1:
+            raise MmdsError(f"--size {cfg.size}: expected N or WxH in pixels")
+        for recs in firsts:
+            for r in recs.values():
+                r.resize = tuple(cfg.size) if r.map.family == "images" else None
     created = _prepare_out(root, cfg)
     try:
         return _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progress, t_start)
@@ -477,8 +489,9 @@ def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg:
     for f in firsts[1:]:
         for k, r in f.items():
             ref = firsts[0].get(k, r)
-            if r.shape != ref.shape:
-                raise MmdsError(f"topic {k}: images are {ref.shape} in one bag and {r.shape} in another")
+            if r.out_shape != ref.out_shape:
+                raise MmdsError(f"topic {k}: images are {ref.out_shape} in one bag and {r.out_shape} in another "
+                                "(--size makes them one size)")
             if r.names != ref.names:
                 raise MmdsError(f"topic {k}: values {ref.names} in one bag and {r.names} in another: import the "
                                 "bags separately")
@@ -489,7 +502,7 @@ def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg:
         r, fam = recs[t.topic], t.family
         if fam == "images":
             cam = stream_name_of(t)
-            h, w = r.shape[:2]
+            h, w = r.out_shape[:2]
             cameras.setdefault(cam, {"name": cam, "id": -1, "height": h, "width": w, "topics": []})["topics"].append(
                 t.topic)
             if r.kind == "rgb":
@@ -516,6 +529,8 @@ def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg:
     for t in topics:
         if t.family == "camera_info":
             info = recs[t.topic].info
+            if cfg.size and (info["height"], info["width"]) != tuple(cfg.size):
+                info = decode.scale_camera_info(info, tuple(cfg.size))
             cam = cameras.setdefault(stream_name_of(t), {"name": stream_name_of(t), "id": -1, "height": info["height"],
                                                          "width": info["width"], "topics": []})
             cam.update({k: v for k, v in info.items() if k not in ("height", "width")}, camera_info_topic=t.topic)
@@ -588,8 +603,14 @@ class _Sink:
                 frame["t_ns"] = np.array([ep.frame_t[k]], np.int64)
                 lr.add(frame)
             lr.close()
-        except BaseException:
+        except BaseException as exc:
             lr.abort()
+            import av
+
+            if isinstance(exc, av.error.FFmpegError):  # e.g. images below the encoder's minimum size
+                why = str(exc).rsplit(";", 1)[-1].strip()[:120]
+                raise MmdsError(f"the video encoder refused the images ({exc.strerror}; {why}): choose another "
+                                "--size or --codec") from None
             raise
         counts = {}
         for cam, (ev, fi) in ep.events.items():
@@ -656,10 +677,11 @@ def _decoded_images(reader, paths, conns, recs, need, progress):
             if i not in need[c.topic]:
                 continue
             tm = recs[c.topic].map
+            rec = recs[c.topic]
             kind, arr = _image(tm, reader.deserialize(raw, c.msgtype))
-            if arr.shape != recs[c.topic].shape:
-                raise MmdsError(f"topic {c.topic}: image {i} is {arr.shape}, the first was {recs[c.topic].shape}")
-            yield c.topic, i, arr
+            if arr.shape != rec.shape:
+                raise MmdsError(f"topic {c.topic}: image {i} is {arr.shape}, the first was {rec.shape}")
+            yield c.topic, i, decode.resize(kind, arr, rec.resize) if rec.resize else arr
     except MmdsError:
         raise
     except Exception as exc:  # noqa: BLE001
