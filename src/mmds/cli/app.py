@@ -489,7 +489,7 @@ def import_(
                   + (", ..." if len(s["unmapped"]) > 6 else "") + ")[/]")
     out.print(f"[bold green]imported[/] {s['episodes']} episodes, {s['frames']} frames, {s['events']} events, "
               f"{s['bytes'] / 2**20:.1f} MiB in {s['seconds']:.1f} s")
-    out.print(f"dataset: {s['out']}")
+    out.print(f"dataset: {s['out']}  (look at it: mmds view {s['out']})")
 
 
 def _image_size(value: str) -> tuple[int, int]:
