@@ -347,8 +347,7 @@ def _prepare(cfg: CollectConfig, root: Path) -> list[int]:
 def _dataset_meta(cfg: CollectConfig, env) -> dict:
     spec = env.describe()
     spec["lerobot_fps"] = lerobot_io.lerobot_fps(env.fps)
-    spec["depth_encoding"] = {"codec": "hevc", "pix_fmt": "gray12le", "lossless": True, "depth_min": 0.0,
-                              "depth_max": env.depth_max, "use_log": False}
+    spec["depth_encoding"] = lerobot_io.depth_encoding(env.depth_max)
     return {"format": "mmds-dataset/1", "spec": spec, "formats": list(cfg.format), "config": cfg.to_dict(),
             "policy": {"spec": cfg.policy, "noise": cfg.noise}, "command": sys.argv, "versions": versions(),
             "features": sorted(dataset_features(cfg, env))}

@@ -75,6 +75,12 @@ def encoders(codec: str, depth_max: float, crf: int | None = None):
     return rgb, depth
 
 
+def depth_encoding(depth_max: float) -> dict:
+    """How :func:`encoders` stores depth (the spec's ``depth_encoding`` entry)."""
+    return {"codec": "hevc", "pix_fmt": "gray12le", "lossless": True, "depth_min": 0.0, "depth_max": float(depth_max),
+            "use_log": False}
+
+
 class EpisodeDataset:
     """A one-episode LeRobot dataset under ``root`` (which must not exist yet)."""
 

@@ -401,10 +401,10 @@ def _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progre
     if not episodes:
         raise MmdsError("no episode has data on every mapped stream at once (the streams' time ranges do not "
                         "overlap: try --time receive, or map fewer topics)")
-    streams, features, spec = _describe(firsts, topics, fps, own, cfg)
-    task = cfg.task or (own["spec"]["env"].split(":", 1)[-1] if own else Path(cfg.bags[0]).stem)
     depth_max = _depth_max(cfg, own)
-    sink = _Sink(root, fps, features, cfg.codec, depth_max, task, streams)
+    _, features, spec = _describe(firsts, topics, fps, own, cfg, depth_max)
+    task = cfg.task or (own["spec"]["env"].split(":", 1)[-1] if own else Path(cfg.bags[0]).stem)
+    sink = _Sink(root, fps, features, cfg.codec, depth_max, task)
     for gi, recs in enumerate(firsts):
         eps = [e for e in episodes if e.group == gi]
         if eps:
@@ -483,7 +483,7 @@ def _depth_max(cfg: ImportConfig, own: dict | None) -> float:
     return DEFAULT_DEPTH_MAX
 
 
-def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg: ImportConfig):
+def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg: ImportConfig, depth_max: float):
     """(streams, LeRobot features, spec) from what pass 1 saw."""
     recs = {k: v for f in firsts for k, v in f.items()}
     for f in firsts[1:]:
@@ -509,9 +509,8 @@ def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg:
                 streams.append(StreamSpec(t.stream, "rgb", (h, w, 3), "uint8", "intensity (0-255)",
                                           {"kind": "scale", "scale": 1 / 255}, cam))
             elif r.kind == "depth":
-                dmax = _depth_max(cfg, own)
                 streams.append(StreamSpec(t.stream, "depth", (h, w), "float32", "m",
-                                          {"kind": "clip_scale", "min": 0.0, "max": dmax}, cam))
+                                          {"kind": "clip_scale", "min": 0.0, "max": depth_max}, cam))
             else:
                 streams.append(StreamSpec(t.stream, "segmentation", (h, w), "int32", "label", {"kind": "none"}, cam))
         elif fam == "events":
@@ -568,8 +567,7 @@ def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg:
                                                                                  for s in streams) else None}
     spec.update(streams=[s.to_dict() for s in streams], fps=fps, lerobot_fps=lerobot_io.lerobot_fps(fps),
                 source="ros", modalities=sorted({s.modality for s in streams}))
-    spec["depth_encoding"] = {"codec": "hevc", "pix_fmt": "gray12le", "lossless": True, "depth_min": 0.0,
-                              "depth_max": _depth_max(cfg, own), "use_log": False}
+    spec["depth_encoding"] = lerobot_io.depth_encoding(depth_max)
     return streams, features, spec
 
 
@@ -577,10 +575,9 @@ def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg:
 class _Sink:
     """Writes planned episodes frame by frame into staging, then renames each when complete."""
 
-    def __init__(self, root: Path, fps: float, features: dict, codec: str, depth_max: float, task: str,
-                 streams: list[StreamSpec]):
+    def __init__(self, root: Path, fps: float, features: dict, codec: str, depth_max: float, task: str):
         self.root, self.fps, self.features, self.codec, self.depth_max = root, fps, features, codec, depth_max
-        self.task, self.streams = task, streams
+        self.task = task
         self.index = 0
 
     def write(self, ep: _Episode, images) -> None:
@@ -593,7 +590,7 @@ class _Sink:
         try:
             n = len(ep.frame_t)
             for k in range(n):
-                obs = {key: arr for key, arr in images(k).items()}
+                obs = images(k)
                 for stream, dtype in (("state", np.float32), ("physics", np.float64)):
                     if stream in ep.lowdim:
                         obs[stream] = ep.lowdim[stream][k].astype(dtype)
@@ -630,10 +627,6 @@ class _Sink:
 def _second_pass(paths: list[Path], recs: dict[str, _Topic], episodes: list[_Episode], sink: _Sink, progress) -> None:
     """Decode the shown images in bag order and write each episode as its frames complete."""
     image_topics = [t for t, r in recs.items() if r.map.family == "images"]
-    need: dict[str, set[int]] = {t: set() for t in image_topics}
-    for ep in episodes:
-        for t in image_topics:
-            need[t].update(int(i) for i in ep.holds[t])
     if not image_topics:
         for ep in episodes:
             sink.write(ep, lambda k: {})
@@ -643,6 +636,9 @@ def _second_pass(paths: list[Path], recs: dict[str, _Topic], episodes: list[_Epi
         for t in image_topics:
             for k, i in enumerate(ep.holds[t]):
                 last_use[(t, int(i))] = (e, k)
+    need: dict[str, set[int]] = {t: set() for t in image_topics}  # the images some frame shows
+    for t, i in last_use:
+        need[t].add(i)
     reader = open_reader(paths)
     cache: dict[tuple[str, int], np.ndarray] = {}
     try:
