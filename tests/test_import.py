@@ -264,7 +264,7 @@ def test_killed_import_reads_as_incomplete_and_a_rerun_replaces_it(tmp_path):
     assert not (out / "meta" / "mmds.json").exists()  # killed before its commit (lerobot takes seconds to load)
     r = _mmds("info", out)
     assert r.returncode == 2 and "holds an interrupted import" in r.stderr
-    assert not validate(out).ok
+    assert "an interrupted `mmds import` (run the same import again" in validate(out).errors[0]
     s = import_bags(ImportConfig(bags=(str(bag),), out=str(out), fps=5))
     assert s["episodes"] == 1 and validate(out).ok
 
@@ -344,6 +344,50 @@ def test_failed_import_leaves_nothing_and_errors_are_one_line(tmp_path):
     with pytest.raises(MmdsError, match="acme_msgs/msg/Thing is not one mmds imports.*--skip-unknown"):
         import_bags(ImportConfig(bags=(str(tmp_path / "unk"),), out=str(tmp_path / "u"), fps=5,
                                  map=str(tmp_path / "m.yaml")))
+    with pytest.raises(MmdsError, match="every mapped topic was left out: /acme/thing: not a message type mmds"):
+        import_bags(ImportConfig(bags=(str(tmp_path / "unk"),), out=str(tmp_path / "u"), fps=5,
+                                 map=str(tmp_path / "m.yaml"), skip_unknown=True))
+
+
+def test_option_map_and_bag_mismatch_errors_name_the_fix(tmp_path):
+    from mmds.cli.app import _image_size
+
+    bag = tmp_path / "bag"
+    _write_bag(bag, bursts=((1.0, 2.0),))
+
+    def refused(match, **kw):
+        with pytest.raises(MmdsError, match=match):
+            import_bags(ImportConfig(**{"bags": (str(bag),), "out": str(tmp_path / "x"), "fps": 5} | kw))
+        assert not (tmp_path / "x").exists()
+
+    refused("give at least one bag", bags=())
+    refused(r"--time 'exact': choose auto, header or receive", time="exact")
+    refused("--fps must be positive, got -1", fps=-1)
+    refused("unknown video codec 'mjpeg'", codec="mjpeg")
+    refused(r"--split 'hourly': choose bag or gap", split="hourly")
+    refused(r"--size \(5,\): expected N or WxH", size=(5,))
+    with pytest.raises(MmdsError, match=r"--size '8x': expected N or WxH in pixels"):
+        _image_size("8x")
+    assert _image_size("84") == (84, 84) and _image_size("128x96") == (96, 128)
+    for text, match in (("streams: [", "not valid YAML"), ("format: other/1\nstreams: {}", "expected `format: mmds"),
+                        ("streams:\n  /cmd_vel: [1]", "topic /cmd_vel: expected {stream: NAME}"),
+                        ("streams:\n  /cmd_vel: action\n  /joint_states: {stream: action}", "both map to 'action'"),
+                        ("streams:\n  /cmd_vel: action\nepisodes: {split: daily}", "episodes.split 'daily'"),
+                        ("streams:\n  /cmd_vel: null", "maps no topic to a stream")):
+        (tmp_path / "m.yaml").write_text(text)
+        refused(match, map=str(tmp_path / "m.yaml"))
+    refused("--map .*nope.yaml: no such file .*--inspect", map=str(tmp_path / "nope.yaml"))
+    # streams that never overlap in time: every 10 ms of silence ends an episode
+    (tmp_path / "m.yaml").write_text("streams:\n  /cmd_vel: action\n  /cam/depth/image_raw: images.cam_depth\n")
+    refused("no episode has data on every mapped stream at once", map=str(tmp_path / "m.yaml"), split="gap",
+            gap_s=0.01)
+    # two bags that disagree
+    other = tmp_path / "other"
+    _write_bag(other, bursts=((1.0, 2.0),), bad_image=(0, 0))  # 2 px wider from its first image
+    refused(r"topic /cam/color/image_raw: images are \(24, 32, 3\) in one bag and \(24, 34, 3\) in another",
+            bags=(str(bag), str(other)))
+    refused(r"bag has no message on topic /test/nav_msgs/odometry \(stream state\): import that bag separately",
+            bags=(str(bag), str(DATA / "sensor_msgs_ros2_mcap")), skip_unknown=True, map=None)
 
 
 # ---- mmds' own MCAP files ----------------------------------------------------------------------
