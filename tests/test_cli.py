@@ -26,13 +26,13 @@ def test_demo_records_every_stream(tmp_path):
     from mmds.datasets.lerobot_io import open_dataset
 
     out = tmp_path / "demo"
-    r = mmds_cli("demo", "--out", str(out), "--episodes", "2", "--max-steps", "6", "--size", "48",
+    r = mmds_cli("demo", "--out", str(out), "--episodes", "2", "--max-steps", "6", "--size", "64",
                  "--cameras", "fixed,lookatcart", "--pretrain-steps", "2", "--eval-frames", "16", "--seeds", "1",
                  "--eval-episodes", "1")
     assert r.returncode == 0, r.stderr
     assert f"dataset:       {out / 'dataset'}" in r.stdout and "contact sheet:" in r.stdout
     # the pipeline: a2c pretrained on the first camera's RGB + depth, evaluated frozen vs scratch, reported
-    assert f"encoder:       {out / 'pretrain' / 'a2c' / 'encoder'}" in r.stdout
+    assert f"encoder:       {out / 'pretrain' / 'a2c' / 'encoder'} (feature spread" in r.stdout
     assert f"report:        {out / 'report' / 'report.md'}" in r.stdout
     enc = json.loads((out / "pretrain" / "a2c" / "encoder" / "encoder.json").read_text())
     assert list(enc["streams"]) == ["observation.images.fixed", "observation.images.fixed_depth"]
@@ -50,8 +50,9 @@ def test_demo_records_every_stream(tmp_path):
     assert (out / "episode-000000.mp4").stat().st_size > 0
     ds = open_dataset(out / "dataset")
     item = ds[7]
-    assert item["observation.images.lookatcart"].shape == (3, 48, 48)
-    assert item["observation.images.fixed_depth"].shape == (1, 48, 48)
+    assert item["observation.images.lookatcart"].shape == (3, 64, 64)
+    assert item["observation.images.fixed_depth"].shape == (1, 64, 64)
+    assert enc["arch"] == "sagan" and enc["kwargs"]["input_norm"]  # A2C's encoder with Table 1's Normalize
     assert sorted(p.name for p in (out / "dataset" / "mcap").iterdir()) == ["episode-000000.mcap",
                                                                           "episode-000001.mcap"]
     assert (out / "dataset" / "events" / "lookatcart" / "episode-000001.parquet").is_file()

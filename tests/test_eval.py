@@ -172,14 +172,41 @@ def test_finetune_with_the_pretraining_loss_kept_on(tmp_path):
     pre = pretrain(PretrainConfig(method="a2c", data=str(tmp_path / "ds"), encoder="conv4", steps=2, batch_size=8,
                                   out=str(tmp_path / "a2c"), options={"queue_size": 16}, tensorboard=False))
     enc = pre["encoder_path"]
-    evaluate(_tiny(tmp_path, "aux", encoder=enc, mode="finetune", aux=True, frames=120, eval_every=120))
+    evaluate(_tiny(tmp_path, "aux", encoder=enc, mode="finetune", aux="a2c", frames=120, eval_every=120))
     rows = [json.loads(x) for x in (tmp_path / "aux" / "seed_0" / "train.jsonl").read_text().splitlines()]
     assert np.isfinite(rows[-1]["aux_loss"]) and rows[-1]["critic_loss"] > 0
     before = encoders.load(enc).state_dict()
     after = encoders.load(tmp_path / "aux" / "seed_0" / "policy" / "encoder").state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)
-    with pytest.raises(MmdsError, match="--aux keeps a pretraining method's losses on"):
-        evaluate(_tiny(tmp_path, "aux2", encoder=enc, mode="frozen", aux=True))
+    with pytest.raises(MmdsError, match="--aux trains a method's losses jointly with SAC"):
+        evaluate(_tiny(tmp_path, "aux2", encoder=enc, mode="frozen", aux="a2c"))
+    with pytest.raises(MmdsError, match="was pretrained with a2c; pass --aux a2c"):
+        evaluate(_tiny(tmp_path, "aux3", encoder=enc, mode="finetune", aux="ddm"))
+    with pytest.raises(MmdsError, match="unknown --aux method 'bogus'"):
+        evaluate(_tiny(tmp_path, "aux4", encoder="scratch", aux="bogus"))
+
+
+def test_joint_protocol_from_scratch_trains_the_method_with_sac(tmp_path):
+    """`--encoder scratch --aux ddm` (DDM Eq. 13): the dissected encoder starts fresh, the critic and
+    the DDM losses both train it, the actor never does; under the occlusion condition (Table A4)."""
+    from typer.testing import CliRunner
+
+    from mmds.cli.app import app
+
+    out = tmp_path / "joint"
+    r = CliRunner().invoke(app, ["eval", "--encoder", "scratch", "--aux", "ddm", "--env", "dmc:cartpole-balance",
+                                 "--modalities", "rgb,depth", "--condition", "occlusion", "--size", "64",
+                                 "--frames", "120", "--seeds", "1", "--eval-every", "120", "--eval-episodes", "1",
+                                 "--option", "batch_size=8", "--option", "hidden=32", "--option", "seed_steps=5",
+                                 "--device", "cpu", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(x) for x in (out / "seed_0" / "train.jsonl").read_text().splitlines()]
+    assert np.isfinite(rows[-1]["aux_loss"]) and rows[-1]["critic_loss"] > 0
+    enc = encoders.load(out / "seed_0" / "policy" / "encoder")
+    assert enc.mmds_config["arch"] == "dissected" and enc.feature_dim == 100
+    cfg = json.loads((out / "config.json").read_text())["config"]
+    assert cfg["aux"] == "ddm" and cfg["condition"] == "occlusion"
+    assert json.loads((out / "summary.json").read_text())["label"] == "scratch+ddm (sac)"
 
 
 def test_seeds_in_parallel_processes_match_sequential_ones(tmp_path):

@@ -89,17 +89,13 @@ def test_loader_stacks_transitions_and_aligned_augmentation(data):
     aug = aug_loader._draw_augmentation(8)
     shifted, _ = aug_loader._images(idx, aug)
     ref, _ = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0))._images(
-        idx, {"dx": None, "dy": None, "hflip": np.zeros(8, bool), "vflip": np.zeros(8, bool), "drop": None})
+        idx, {"dx": None, "dy": None, "hflip": np.zeros(8, bool), "vflip": np.zeros(8, bool), "mask": None})
     for key in (RGB, DEPTH):
         for i in range(8):
             padded = torch.nn.functional.pad(ref[key][i:i + 1], (4, 4, 4, 4), mode="replicate")[0]
             dy, dx = aug["dy"][i], aug["dx"][i]
             want = padded[:, dy:dy + 64, dx:dx + 64].flip(-1)
             torch.testing.assert_close(shifted[key][i], want, msg=f"{key} {i}")
-    drop = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0, modality_dropout=1.0, batch_size=32))
-    d = drop.sample()["obs"]
-    zero = torch.stack([(d[k].flatten(1).abs().sum(1) == 0) for k in (RGB, DEPTH)], 1)
-    assert (zero.sum(1) == 1).all()  # exactly one stream masked per sample, never both
     with pytest.raises(MmdsError, match="no image stream"):
         BatchLoader(cache, LoaderConfig(streams=("observation.images.nope",)))
 
@@ -364,8 +360,8 @@ def test_ddm_terms_train_exactly_their_parameters(data, tmp_path):
     from mmds.pretrain.ddm import DDM, DDMConfig
 
     streams = {RGB: 3, DEPTH: 1}
-    obs = {RGB: torch.rand(6, 3, 32, 32), DEPTH: torch.rand(6, 1, 32, 32)}
-    nxt = {RGB: torch.rand(6, 3, 32, 32), DEPTH: torch.rand(6, 1, 32, 32)}
+    obs = {RGB: torch.rand(6, 3, 40, 40), DEPTH: torch.rand(6, 1, 40, 40)}
+    nxt = {RGB: torch.rand(6, 3, 40, 40), DEPTH: torch.rand(6, 1, 40, 40)}
     batch = {"obs": obs, "next_obs": nxt, "action": torch.rand(6, 1), "reward": torch.rand(6)}
     # parts of the model each term may train (encoder parts: trunks, consistent C_i, inconsistent U_i)
     terms = {"w_mp": {"trunks", "consistent", "F"}, "w_tp": {"trunks", "consistent", "G"},
@@ -373,7 +369,7 @@ def test_ddm_terms_train_exactly_their_parameters(data, tmp_path):
              "w_r": {"trunks", "consistent", "inconsistent", "R"}}
     for term, trained in terms.items():
         torch.manual_seed(0)
-        m = DDM(encoders.build("dissected", streams, (32, 32)), DDMConfig(**{w: float(w == term) for w in terms}),
+        m = DDM(encoders.build("dissected", streams, (40, 40)), DDMConfig(**{w: float(w == term) for w in terms}),
                 action_dim=1)
         loss, metrics = m.loss(batch, torch.Generator())
         assert {"mp", "tp", "orth", "fp", "r"} <= set(metrics)
@@ -384,7 +380,7 @@ def test_ddm_terms_train_exactly_their_parameters(data, tmp_path):
             got = any(_grads(part).values())
             assert got == (name in trained), f"{term}: {name} {'got' if got else 'missed'} gradients"
     with pytest.raises(MmdsError, match="at least 2 modalities"):
-        encoders.build("dissected", {RGB: 3}, (32, 32))
+        encoders.build("dissected", {RGB: 3}, (40, 40))
     s = pretrain(PretrainConfig(method="ddm", data=str(data), encoder="conv4", steps=2, batch_size=8, frame_stack=1,
                                 out=str(tmp_path / "ddm"), log_every=1))
     assert np.isfinite(s["final"]["loss"])

@@ -35,7 +35,7 @@ class PipelineBudget:
     train: bool = True
     pretrain_steps: int = 200
     pretrain_batch: int = 32
-    encoder: str = "conv4"
+    encoder: str = "auto"  # a2c's paper encoder (sagan, needs >= 64x64 images); conv4 for smaller ones
     eval_frames: int = 2000
     seeds: int = 2
     eval_episodes: int = 2
@@ -106,4 +106,5 @@ def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars) 
             runs[name] = evaluate(ecfg, progress=advance)
     rep = report([out / "eval" / n for n in runs], out / "report")
     return {"encoder": pre["encoder_path"], "pretrain": pre["out"], "eval_runs": [r["run"] for r in runs.values()],
-            "report": rep["table"], "report_figure": rep["figure"], "report_rows": rep["rows"]}
+            "report": rep["table"], "report_figure": rep["figure"], "report_rows": rep["rows"],
+            "feature_spread": pre["feature_spread"], "pretrain_warnings": pre["warnings"]}

@@ -56,13 +56,15 @@ def demo(
     ] = "rgb,depth,segmentation,events,state",
     cameras: Annotated[str, typer.Option(help="Comma-separated camera names or ids.")] = "fixed",
     size: Annotated[int, typer.Option(help="Image side in pixels.")] = 84,
-    episodes: Annotated[int, typer.Option(help="Episodes to record.")] = 2,
+    episodes: Annotated[int, typer.Option(help="Episodes to record (the last is held out of pretraining).")] = 4,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Recorded frames per episode.")] = 50,
     condition: Annotated[str, typer.Option(help="normal, midnight, dazzling, noisy, occlusion (or a+b).")] = "normal",
     seed: Annotated[int, typer.Option(help="Seed of the task, sensors and policy.")] = 0,
     profile: Annotated[str, typer.Option(help="Visual profile: fast or standard.")] = "fast",
     events: Annotated[str, typer.Option(help="Event-simulator preset.")] = "carla-default",
     pretrain_steps: Annotated[int, typer.Option("--pretrain-steps", help="a2c pretraining steps.")] = 200,
+    encoder: Annotated[str, typer.Option(help="a2c's encoder: auto (sagan, A2C Table 2; needs --size 64 or more) "
+                                         "or conv4.")] = "auto",
     eval_frames: Annotated[str, typer.Option("--eval-frames", help="SAC frames per seed and encoder.")] = "2000",
     seeds: Annotated[int, typer.Option(help="Evaluation seeds.")] = 2,
     eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Episodes per evaluation.")] = 2,
@@ -76,7 +78,7 @@ def demo(
     if min(pretrain_steps, seeds, eval_episodes, _frames(eval_frames)) < 1:
         raise MmdsError("--pretrain-steps, --eval-frames, --eval-episodes and --seeds must be at least 1")
     budget = PipelineBudget(train=not record_only, pretrain_steps=pretrain_steps, eval_frames=_frames(eval_frames),
-                            seeds=seeds, eval_episodes=eval_episodes)
+                            seeds=seeds, eval_episodes=eval_episodes, encoder=encoder)
 
     cfg = CollectConfig(
         out=out_dir,
@@ -106,7 +108,11 @@ def demo(
     out.print(f"contact sheet: {summary['contact_sheet']}")
     out.print(f"video:         {summary['video']}")
     if "encoder" in summary:
-        out.print(f"encoder:       {summary['encoder']}")
+        fs = summary["feature_spread"]
+        out.print(f"encoder:       {summary['encoder']} (feature spread {fs['relative']:.3g}x the fresh encoder's "
+                  f"on {fs['on']}{', COLLAPSED' if fs['collapsed'] else ''})")
+        for w in summary["pretrain_warnings"]:
+            console.print(f"[bold yellow]warning:[/] {w}")
         out.print(f"report:        {summary['report']}")
         out.print(f"curves:        {summary['report_figure']}")
     out.print(f"next:          mmds info {summary['dataset']}")
@@ -291,12 +297,14 @@ def pretrain(
     method: Annotated[str, typer.Argument(help="Method: a2c, dmr, ddm; baselines curl, ae, deepmdp, random "
                                           "(untrained).")],
     data: Annotated[str, typer.Option(help="A LeRobot v3 dataset folder (from `mmds collect`).")] = "",
-    encoder: Annotated[str, typer.Option(help="Encoder architecture: sagan (A2C Table 2, 512-d) or conv4 "
-                                         "(DrQ, 50-d per stream).")] = "sagan",
+    encoder: Annotated[str, typer.Option(help="Encoder architecture: auto (the method's paper encoder: a2c sagan, "
+                                         "ddm its dissected ddm trunks, others conv4), sagan (A2C Table 2, "
+                                         "512-d), conv4 (DrQ, 50-d per stream); ddm: its trunk (ddm, conv4, "
+                                         "sagan).")] = "auto",
     steps: Annotated[int, typer.Option(help="Gradient steps.")] = 1000,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Batch size (0: the method's default, a2c 256).")]
     = 0,
-    lr: Annotated[float, typer.Option(help="Learning rate (0: the method's default, a2c 0.01).")] = 0.0,
+    lr: Annotated[float, typer.Option(help="Learning rate (0: the method's default, a2c 0.01 with sagan).")] = 0.0,
     frame_stack: Annotated[int, typer.Option("--frame-stack", help="Frames stacked per observation.")] = 3,
     streams: Annotated[str, typer.Option(help="Comma-separated image features (default: all of the dataset's).")]
     = "",
@@ -313,6 +321,8 @@ def pretrain(
     compile_backend: Annotated[str, typer.Option("--compile-backend", help="torch.compile backend (inductor; "
                                                  "aot_eager needs no C compiler).")] = "inductor",
     tensorboard: Annotated[bool, typer.Option(help="Also log metrics to DIR/tensorboard.")] = True,
+    holdout: Annotated[float, typer.Option(help="Fraction of episodes held out of training for the feature-spread "
+                                           "check (0: train on all).")] = 0.1,
     option: Annotated[list[str], typer.Option("--option", help="Method option key=value (repeatable), e.g. "
                                               "queue_size=4096, momentum=0.999, temperature=0.07.")] = [],  # noqa: B006
 ) -> None:
@@ -324,16 +334,24 @@ def pretrain(
                          lr=lr or None, frame_stack=frame_stack, streams=_csv(streams) or None, out=out_dir,
                          resume=resume, seed=seed, device=device, no_attention=no_attention,
                          checkpoint_every=checkpoint_every, precision=precision, compile=compile_,
-                         compile_backend=compile_backend, tensorboard=tensorboard, options=_options(option))
+                         compile_backend=compile_backend, tensorboard=tensorboard, holdout=holdout,
+                         options=_options(option))
     with LazyBar(steps, "steps", f"pretraining {method}", console, rate=True) as advance:
         summary = run_pretrain(cfg, progress=advance)
     if "rank" in summary:  # a non-zero torchrun rank: rank 0 reports
         return
     final = summary.get("final") or {}
     shown = ", ".join(f"{k} {v:.4g}" for k, v in final.items() if k not in ("step", "time"))
-    out.print(f"[bold green]pretrained[/] {method}/{encoder}: {summary['steps']} steps in {summary['seconds']:.1f} s"
-              + (f" ({shown})" if shown else "") + f", data wait {100 * summary['data_wait_fraction']:.1f}%"
+    out.print(f"[bold green]pretrained[/] {method}/{summary['encoder']}: {summary['steps']} steps in "
+              f"{summary['seconds']:.1f} s" + (f" ({shown})" if shown else "")
+              + f", data wait {100 * summary['data_wait_fraction']:.1f}%"
               + (f", {summary['world_size']} processes" if summary["world_size"] > 1 else ""))
+    fs = summary["feature_spread"]
+    colour = "red" if fs["collapsed"] else "green"
+    out.print(f"feature spread: [bold {colour}]{fs['relative']:.3g}x[/] the fresh encoder's on {fs['frames']} "
+              f"{fs['on']} (collapse below 0.1x)")
+    for w in summary["warnings"]:
+        console.print(f"[bold yellow]warning:[/] {w}")
     out.print(f"encoder: {summary['encoder_path']}")
 
 
@@ -545,9 +563,13 @@ def eval_(
     = "10k",
     out_dir: Annotated[str, typer.Option("--out", help="Run folder (new, or with --resume).")] = "runs/eval",
     resume: Annotated[bool, typer.Option("--resume", help="Continue every seed from its last checkpoint.")] = False,
-    aux: Annotated[bool, typer.Option("--aux", help="Finetune: keep the pretraining method's losses on (SAC).")]
-    = False,
+    aux: Annotated[str, typer.Option("--aux", help="Train a method's losses jointly with SAC: ddm, dmr, deepmdp, "
+                                     "curl, ae, a2c. With --encoder scratch the method's own encoder starts fresh "
+                                     "(the DDM / DMR papers' protocol); with an exported encoder (--mode "
+                                     "finetune) its pretraining run continues online.")] = "",
     aux_weight: Annotated[float, typer.Option("--aux-weight", help="Weight of the auxiliary losses.")] = 1.0,
+    aux_option: Annotated[list[str], typer.Option("--aux-option", help="Option of the --aux method key=value "
+                                                  "(repeatable), e.g. mask_ratio=0.")] = [],  # noqa: B006
     option: Annotated[list[str], typer.Option("--option", help="Agent option key=value (repeatable), e.g. "
                                               "batch_size=256, lr=1e-3, num_envs=8.")] = [],  # noqa: B006
 ) -> None:
@@ -559,7 +581,7 @@ def eval_(
                      frames=_frames(frames), seeds=seeds, seed=seed, eval_every=_frames(eval_every),
                      eval_episodes=eval_episodes, action_repeat=action_repeat or None, parallel=parallel,
                      device=device, checkpoint_every=_frames(checkpoint_every), out=out_dir, resume=resume,
-                     aux=aux, aux_weight=aux_weight, options=_options(option))
+                     aux=aux, aux_weight=aux_weight, aux_options=_options(aux_option), options=_options(option))
     from mmds.finetune.runner import check
 
     check(cfg)

@@ -12,8 +12,10 @@ One batch is a dict of torch tensors:
 ``kind="transition"`` samples only frames whose successor is in the same episode and adds
 ``next_obs`` (o_t, a_t, r_t, o_t+1, done). Augmentations are drawn once per sample and applied to
 every aligned image stream alike (random shift by up to ``pad`` pixels, DrQ; horizontal / vertical
-flips); colour jitter changes RGB only; ``modality_dropout`` zeroes one whole image stream of a
-sample with that probability (DDM's modality masking; never all of them). A background thread
+flips); colour jitter changes RGB only; ``mask_ratio`` is DDM's masking (Sec. 4.1 / Table A4):
+independently at every time step (every frame of a stack), one random image stream loses a
+random rectangle of that fraction of its area (set to 0, as the ``occlusion`` condition does;
+a frame shared by o_t and o_t+1 keeps its mask). A background thread
 prepares ``prefetch`` batches ahead so a training step does not wait on data;
 ``wait_fraction`` says how often it did. Each batch carries ``rng_state``, the sampler's state after
 drawing it: restoring that state (``loader.rng.bit_generator.state = ...``) before iterating again
@@ -46,7 +48,7 @@ class LoaderConfig:
     hflip: float = 0.0  # probability of a horizontal flip
     vflip: float = 0.0
     color_jitter: float = 0.0  # brightness / contrast strength (RGB only)
-    modality_dropout: float = 0.0
+    mask_ratio: float = 0.0  # DDM masking: area fraction of one stream per frame (0: off)
     depth_clip: float | None = None  # metres
     event_bins: int = 5  # voxel-grid bins per frame for event streams (DMR Eq. 8)
     seed: int = 0
@@ -140,8 +142,8 @@ class BatchLoader:
         offsets = np.arange(-(S - 1), W_ - S + 1)
         frames = np.maximum(idx[:, None] + offsets[None], self.episode_start[idx][:, None])  # (B, W_)
         out, out_next = {}, {}
-        drop = aug["drop"]
         B = len(idx)
+        masks = self._masks(aug, W_)
         for j, key in enumerate(self.streams):
             if key in self.event_keys:  # voxel grids built from the raw events, already normalised
                 grids = self._event_grids(key, frames.ravel())  # (B*W_, bins, H, W)
@@ -154,12 +156,30 @@ class BatchLoader:
                 x = self._normalise(key, raw)
             if key not in self.depth and key not in self.event_keys and self.cfg.color_jitter > 0:
                 x = self._jitter(x, aug, W_)
-            if drop is not None:
-                x = x * (drop != j).float()[:, None, None, None]
+            if masks is not None:  # (B, W_, H, W) True where stream j is masked
+                m = masks & (aug["mask_stream"][:, :W_] == j)[:, :, None, None]
+                x = x.reshape(B, W_, C, *x.shape[-2:]).masked_fill(m[:, :, None], 0.0).reshape(B, W_ * C, *x.shape[-2:])
             out[key] = x[:, :S * C].to(self.cfg.device, non_blocking=True)
             if with_next:
                 out_next[key] = x[:, C:].to(self.cfg.device, non_blocking=True)
         return out, out_next
+
+    def frames(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        """``{feature: (len(idx), S*C, H, W)}`` of the frames ``idx``, normalised, without augmentation."""
+        n = len(idx)
+        none = {"dx": None, "dy": None, "hflip": np.zeros(n, bool), "vflip": np.zeros(n, bool), "mask": None}
+        return self._images(np.asarray(idx), none)[0]
+
+    def _masks(self, aug: dict, frames: int) -> torch.Tensor | None:
+        """(B, frames, H, W) bool: each frame's masked rectangle (its stream in ``aug["mask_stream"]``)."""
+        if aug.get("mask") is None:
+            return None
+        y0, x0, h, w = (torch.from_numpy(a[:, :frames]) for a in aug["mask"])
+        H, W = self.image_size
+        ys, xs = torch.arange(H), torch.arange(W)
+        rows = (ys >= y0[..., None]) & (ys < (y0 + h)[..., None])  # (B, frames, H)
+        cols = (xs >= x0[..., None]) & (xs < (x0 + w)[..., None])  # (B, frames, W)
+        return rows[..., :, None] & cols[..., None, :]
 
     def _normalise(self, key: str, raw: np.ndarray) -> torch.Tensor:
         """Stored values -> float32 inputs: RGB / 255; depth codes -> metres (lerobot's
@@ -229,10 +249,10 @@ class BatchLoader:
                "dy": rng.integers(0, 2 * pad + 1, n) if pad else None,
                "hflip": rng.random(n) < cfg.hflip, "vflip": rng.random(n) < cfg.vflip,
                "brightness": 1 + rng.uniform(-cfg.color_jitter, cfg.color_jitter, n),
-               "contrast": 1 + rng.uniform(-cfg.color_jitter, cfg.color_jitter, n), "drop": None}
-        if cfg.modality_dropout > 0 and len(self.streams) > 1:
-            which = rng.integers(0, len(self.streams), n)
-            aug["drop"] = torch.from_numpy(np.where(rng.random(n) < cfg.modality_dropout, which, -1))
+               "contrast": 1 + rng.uniform(-cfg.color_jitter, cfg.color_jitter, n), "mask": None}
+        if cfg.mask_ratio > 0:  # one stream and one rectangle per frame of the S + 1 gathered
+            aug["mask_stream"] = torch.from_numpy(rng.integers(0, len(self.streams), (n, cfg.frame_stack + 1)))
+            aug["mask"] = _rectangles(rng, (n, cfg.frame_stack + 1), *self.image_size, cfg.mask_ratio)
         return aug
 
     def _geometric(self, x: np.ndarray, aug: dict) -> np.ndarray:
@@ -289,6 +309,18 @@ class BatchLoader:
     def wait_fraction(self) -> float:
         """Fraction of batches after the first that the consumer had to wait for."""
         return self.waits / max(1, self.batches - 1)
+
+
+def _rectangles(rng: np.random.Generator, shape: tuple, height: int, width: int, ratio: float) -> tuple:
+    """(y0, x0, h, w) int arrays of ``shape``: rectangles of ``ratio`` x the image area, aspect
+    log-uniform in [1/2, 2] (as :func:`mmds.envs.conditions.occlusion_rect`, vectorised)."""
+    area = ratio * height * width
+    aspect = np.exp(rng.uniform(np.log(0.5), np.log(2.0), shape))
+    h = np.clip(np.round(np.sqrt(area * aspect)), 1, height).astype(np.int64)
+    w = np.clip(np.round(area / h), 1, width).astype(np.int64)
+    y0 = (rng.random(shape) * (height - h + 1)).astype(np.int64)
+    x0 = (rng.random(shape) * (width - w + 1)).astype(np.int64)
+    return y0, x0, h, w
 
 
 def _shift_edge(x: np.ndarray, sy: np.ndarray, sx: np.ndarray) -> np.ndarray:

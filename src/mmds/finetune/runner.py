@@ -60,8 +60,9 @@ class EvalConfig:
     device: str = "auto"
     out: str = "runs/eval"
     resume: bool = False
-    aux: bool = False  # finetune: keep the pretraining method's losses on (SAC)
+    aux: str = ""  # a method trained jointly with SAC (mmds.finetune.joint): ddm, dmr, deepmdp, curl, ...
     aux_weight: float = 1.0
+    aux_options: dict = field(default_factory=dict)  # the method's options (its --option k=v)
     options: dict = field(default_factory=dict)  # agent options (SACConfig / PPOConfig fields)
 
     def to_dict(self) -> dict:
@@ -103,9 +104,15 @@ def check(cfg: EvalConfig) -> None:
     if not cfg.eval_conditions:
         raise MmdsError("--eval-conditions is empty: give at least one, e.g. normal")
     agent_config(cfg)
-    if cfg.aux and (cfg.mode != "finetune" or cfg.algo != "sac" or cfg.encoder in KINDS):
-        raise MmdsError("--aux keeps a pretraining method's losses on while fine-tuning: it needs --mode finetune, "
-                        "--algo sac and an --encoder exported by `mmds pretrain`")
+    if cfg.aux:
+        from mmds.finetune.joint import AUX_METHODS
+
+        if cfg.aux not in AUX_METHODS:
+            raise choose("--aux method", cfg.aux, AUX_METHODS)
+        fresh = cfg.encoder == "scratch"
+        if cfg.algo != "sac" or (not fresh and (cfg.mode != "finetune" or cfg.encoder in KINDS)):
+            raise MmdsError("--aux trains a method's losses jointly with SAC: it needs --algo sac and either "
+                            "--encoder scratch or an --encoder exported by `mmds pretrain` with --mode finetune")
     if cfg.encoder not in KINDS and not Path(cfg.encoder).is_dir():
         raise MmdsError(f"--encoder {cfg.encoder!r}: not an exported encoder folder nor one of {', '.join(KINDS)}")
 
@@ -125,7 +132,7 @@ def evaluate(cfg: EvalConfig, progress=None) -> dict:
         raise MmdsError(f"output folder {out} is not empty: add --resume to continue it, or choose a new --out")
     if cfg.resume and (out / "config.json").is_file():
         old = json.loads((out / "config.json").read_text())["config"]
-        fixed = [k for k in ("encoder", "mode", "algo", "env", "modalities", "condition", "seed", "size")
+        fixed = [k for k in ("encoder", "mode", "algo", "env", "modalities", "condition", "seed", "size", "aux")
                  if old.get(k) != cfg.to_dict()[k]]
         if fixed:
             raise MmdsError(f"--resume: {out} was run with a different --{fixed[0].replace('_', '-')} "
@@ -146,9 +153,12 @@ def evaluate(cfg: EvalConfig, progress=None) -> dict:
 
 
 def _seed_worker(cfg_dict: dict, seed: int, folder: str, queue) -> dict:
+    import os
+
     from mmds.perf import tune_malloc
 
     tune_malloc()
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, cfg_dict["parallel"])))  # no oversubscription
     cfg = EvalConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_dict.items()})
     return run_seed(cfg, seed, Path(folder), progress=queue.put)
 
@@ -230,27 +240,6 @@ class _Features:
         return torch.from_numpy(batch[f"{prefix}.h"]).to(self.device)
 
 
-def aux_method(source: Source, device):
-    """The pretraining method (losses, heads, queues) of an exported encoder, restored from the
-    checkpoint of the `mmds pretrain` run the encoder was exported from (``RUN/encoder`` ->
-    ``RUN/checkpoint.pt`` + ``RUN/config.json``)."""
-    from mmds.pretrain.trainer import PretrainConfig, _build_method
-
-    run = Path(source.path).parent
-    if not (run / "checkpoint.pt").is_file() or not (run / "config.json").is_file():
-        raise MmdsError(f"--aux: {run} holds no pretraining checkpoint.pt / config.json next to the encoder")
-    resolved = json.loads((run / "config.json").read_text())
-    pcfg = PretrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in resolved["config"].items()})
-    if pcfg.method == "random":
-        raise MmdsError("--aux: the random encoder has no pretraining loss to keep on")
-    rgb = [f for f, n in source.normalisation.items() if n["kind"] == "rgb"]
-    method, mcfg = _build_method(pcfg, resolved["streams"], rgb, tuple(resolved["image_size"]),
-                                 int(resolved["action_dim"]), device)
-    method.load_state_dict(torch.load(run / "checkpoint.pt", map_location=device, weights_only=False)["model"])
-    method.cfg = mcfg
-    return method
-
-
 def _make_env(cfg: EvalConfig, source: Source, condition: str, seed: int):
     from mmds.envs.dmc import DMCMultiModalEnv
 
@@ -268,17 +257,20 @@ class _Run:
         source = resolve(cfg.encoder, cfg.modalities, cfg.cameras, cfg.size, cfg.frame_stack,
                          depth_clip=self._depth_clip(cfg, seed), seed=seed)
         self.finetune = cfg.encoder == "scratch" or (cfg.mode == "finetune" and source.kind == "path")
-        self.aux = self.aux_opt = None
-        if cfg.aux:  # the method's own module is the agent's encoder: both losses train one set of weights
-            self.aux = aux_method(source, self.device)
-            source.encoder = self.aux.export_encoder()
-            self.aux_opt = torch.optim.Adam(self.aux.trainable(), lr=self.aux.cfg.lr)
-        self.feat = _Features(source, self.finetune, self.device)
-        self.source = source
         self.eval_envs = {c: _make_env(cfg, source, c, seed + EVAL_SEED_OFFSET) for c in cfg.eval_conditions}
         probe = next(iter(self.eval_envs.values()))
         self.action_space = probe.action_space
         self.action_dim = int(np.prod(self.action_space.shape))
+        self.aux = self.aux_opt = None
+        if cfg.aux:  # the method's own module is the agent's encoder: both losses train one set of weights
+            from mmds.finetune.joint import build_aux
+
+            torch.manual_seed(seed)
+            self.aux = build_aux(cfg.aux, source, self.action_dim, cfg.aux_options, seed, self.device)
+            source.encoder = self.aux.export_encoder()
+            self.aux_opt = torch.optim.Adam(self.aux.trainable(), lr=self.aux.cfg.lr)
+        self.feat = _Features(source, self.finetune, self.device)
+        self.source = source
         self.state_dim = int(probe.observation_space["state"].shape[0])
         self.action_repeat = probe.action_repeat
         self.acfg = agent_config(cfg)
@@ -325,14 +317,9 @@ class _Run:
         batch = {"obs": self.feat.batch_input(b, "obs"), "next_obs": self.feat.batch_input(b, "next"),
                  "action": torch.from_numpy(b["action"]).to(self.device),
                  "reward": torch.from_numpy(b["reward"]).to(self.device)}
-        loss, _ = self.aux.loss(batch, self.gen)
-        self.aux_opt.zero_grad(set_to_none=True)
-        (self.cfg.aux_weight * loss).backward()
-        self.aux_opt.step()
-        for hook in ("after_step", "after_batch"):
-            if hasattr(self.aux, hook):
-                getattr(self.aux, hook)()
-        return float(loss.item())
+        from mmds.finetune.joint import aux_step
+
+        return aux_step(self.aux, self.aux_opt, batch, self.cfg.aux_weight, self.gen)
 
     # ---- evaluation -----------------------------------------------------------------------
     def evaluate(self, label: int) -> None:
@@ -602,6 +589,7 @@ def summarise(cfg: EvalConfig, results: list[dict], seconds: float) -> dict:
 
 def label(cfg: EvalConfig) -> str:
     name = Path(cfg.encoder).parent.name if Path(cfg.encoder).is_dir() else cfg.encoder
+    name += f"+{cfg.aux}" if cfg.aux else ""
     return f"{name} ({cfg.mode}, {cfg.algo})" if cfg.encoder not in ("state", "blind", "scratch") else \
         f"{name} ({cfg.algo})"
 

@@ -3,15 +3,21 @@
 Two augmented views of each sampled observation go through the query encoder theta_q and the
 momentum key encoder theta_k; keys of past batches fill a queue of negatives.
 
+    q = theta_q(aug1(o)), k+ = sg(theta_k(aug2(o)))                   (the encoders' own outputs)
     L = -log exp(q . k+ / t) / sum_{i=0..K} exp(q . k_i / t)          (Eq. 1; q, k L2-normalised
                                                                       and a temperature t as in MoCo [17])
     theta_k <- gamma theta_k + (1 - gamma) theta_q                    (momentum update, Sec. 3.1.1)
 
-Only theta_q receives gradients. Augmentations (Table 1): horizontal and vertical flips (p = 0.5),
-random resized crop (scale 0.2–1), random grayscale (p = 0.2), colour jitter (0.4, 0.4, 0.4, 0.1)
-on RGB only, and the ImageNet normalisation of RGB. Geometric ones are drawn once per view and
-applied to every aligned stream (RGB, depth, events) alike. Defaults from Sec. 4: batch 256,
-Adam with learning rate 0.01, each batch used for ten updates. ``attention=False`` is the paper's
+Only theta_q receives gradients. Eq. 1 compares the encoders' outputs directly (MoCo v1, which
+A2C follows); ``projection_dim > 0`` adds a linear projection head (MoCo v2 style) on both sides.
+Augmentations (Table 1): horizontal and vertical flips (p = 0.5), random resized crop (scale
+0.2–1), random grayscale (p = 0.2), colour jitter (0.4, 0.4, 0.4, 0.1) on RGB only; geometric
+ones are drawn once per view and applied to every aligned stream (RGB, depth, events) alike.
+Table 1's last transform, the ImageNet ``Normalize`` of RGB, is deterministic: it is part of the
+encoder (``input_norm``, built by the trainer), so the exported query encoder applies it too.
+The queue never holds more keys than the dataset has distinct frames (more would be keys of
+the positive's own frame, i.e. false negatives). Defaults from Sec. 4: batch 256, Adam with
+learning rate 0.01, each batch used for ten updates. ``attention=False`` is the paper's
 "attention-removed A2C".
 """
 
@@ -25,36 +31,45 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
 
 @dataclass
 class A2CConfig:
-    lr: float = 0.01
+    lr: float | None = None  # None: the paper's 0.01 for sagan, 1e-3 for conv4 (docs/pretrain.md)
     batch_size: int = 256
     updates_per_batch: int = 10
     queue_size: int = 4096  # K - 1 negatives (MoCo uses 65536 on ImageNet; our datasets are small)
     momentum: float = 0.999  # gamma
     temperature: float = 0.07
-    projection_dim: int = 128
-    attention: bool = True
+    projection_dim: int = 0  # 0: Eq. 1 on the encoder's own output
+    attention: bool | None = None  # recorded: whether the encoder has self-attention (sagan only)
     crop_scale: tuple[float, float] = (0.2, 1.0)
+
+    @staticmethod
+    def default_lr(encoder: str) -> float:
+        """Sec. 4.4's 0.01 trains the spectrally normalised SAGAN encoder; conv4 (no spectral
+        normalisation) diverges at it (weights grow 10^5x in 200 steps), so it uses Adam's 1e-3."""
+        return 0.01 if encoder == "sagan" else 1e-3
 
 
 class A2C(nn.Module):
     batch_kind = "obs"
 
     def __init__(self, encoder: nn.Module, streams: dict[str, int], rgb_streams: list[str], cfg: A2CConfig,
-                 seed: int = 0):
+                 seed: int = 0, n_frames: int | None = None):
         super().__init__()
         self.cfg, self.streams, self.rgb_streams = cfg, dict(streams), list(rgb_streams)
+        self.notes: list[str] = []
+        if n_frames is not None and cfg.queue_size > n_frames:
+            self.notes.append(f"a2c: queue_size {cfg.queue_size} is more than the {n_frames} distinct training frames "
+                              f"(keys of the positive's own frame would be negatives): capped at {n_frames}")
+            cfg.queue_size = n_frames
         self.encoder_q = encoder
-        self.head_q = nn.Linear(encoder.feature_dim, cfg.projection_dim)
+        dim = cfg.projection_dim or encoder.feature_dim
+        self.head_q = nn.Linear(encoder.feature_dim, dim) if cfg.projection_dim else nn.Identity()
         self.encoder_k = copy.deepcopy(encoder).requires_grad_(False)
         self.head_k = copy.deepcopy(self.head_q).requires_grad_(False)
         gen = torch.Generator().manual_seed(seed)
-        queue = F.normalize(torch.randn(cfg.queue_size, cfg.projection_dim, generator=gen), dim=1)
+        queue = F.normalize(torch.randn(cfg.queue_size, dim, generator=gen), dim=1)
         self.register_buffer("queue", queue)
         self.register_buffer("queue_ptr", torch.zeros(1, dtype=torch.long))
 
@@ -91,8 +106,8 @@ class A2C(nn.Module):
 
     @staticmethod
     def _colour(x: torch.Tensor, gray: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
-        """Colour jitter (brightness, contrast, saturation, hue shift) + grayscale + ImageNet
-        normalisation, on stacked RGB frames (B, 3S, H, W)."""
+        """Colour jitter (brightness, contrast, saturation, hue shift) + grayscale, on stacked RGB
+        frames (B, 3S, H, W) in [0, 1] (the encoder normalises them afterwards)."""
         B, C, H, W = x.shape
         f = x.view(B, C // 3, 3, H, W)
         b, c, s, h = (jitter[:, i].view(B, 1, 1, 1, 1) for i in range(4))
@@ -104,9 +119,7 @@ class A2C(nn.Module):
         f = f.clamp(0, 1)
         lum = (0.299 * f[:, :, 0] + 0.587 * f[:, :, 1] + 0.114 * f[:, :, 2]).unsqueeze(2)
         f = torch.where(gray.view(B, 1, 1, 1, 1), lum.expand_as(f), f)
-        mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 1, 3, 1, 1)
-        std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 1, 3, 1, 1)
-        return ((f - mean) / std).view(B, C, H, W)
+        return f.reshape(B, C, H, W)
 
     # ---- the loss ---------------------------------------------------------------------------
     def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:

@@ -4,7 +4,9 @@
 ``metrics.jsonl`` (one line per logged step; the same scalars in ``tensorboard/``),
 ``checkpoint.pt`` (model, optimiser, step, every RNG and the loader's position; written to a
 temporary file and renamed, so the last good one always survives kill -9 or a NaN), ``loss.png``
-and ``encoder/`` (the exported encoder) at the end, and ``summary.json``. A method is a module
+and ``encoder/`` (the exported encoder) at the end, and ``summary.json`` (with the exported
+encoder's feature spread on held-out episodes relative to its initialisation,
+:mod:`mmds.pretrain.spread`, and ``warnings``). A method is a module
 with ``batch_kind``, ``trainable()``, ``loss(batch, generator) -> (loss, metrics)``, optional
 ``after_step()`` / ``after_batch()`` and ``export_encoder()``.
 """
@@ -32,7 +34,7 @@ METHODS = ("a2c", "dmr", "ddm", "curl", "ae", "deepmdp", "random")
 class PretrainConfig:
     method: str = "a2c"
     data: str = ""
-    encoder: str = "sagan"
+    encoder: str = "auto"  # auto: the method's paper encoder (mmds.pretrain.build)
     steps: int = 1000
     batch_size: int | None = None  # method default
     lr: float | None = None  # method default
@@ -50,63 +52,10 @@ class PretrainConfig:
     compile_backend: str = "inductor"  # any torch.compile backend (aot_eager: no C compiler needed)
     tensorboard: bool = True  # also log metrics to DIR/tensorboard
     options: dict = field(default_factory=dict)  # method-specific (e.g. queue_size, momentum)
+    holdout: float = 0.1  # fraction of episodes held out of training (the feature-spread check)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-
-def _method_table() -> dict:
-    """name -> (method class, config class); importing each module only when used."""
-    from mmds.pretrain.a2c import A2C, A2CConfig
-    from mmds.pretrain.ae import AEConfig, AutoEncoder
-    from mmds.pretrain.curl import CURL, CURLConfig
-    from mmds.pretrain.ddm import DDM, DDMConfig
-    from mmds.pretrain.deepmdp import DeepMDP, DeepMDPConfig
-    from mmds.pretrain.dmr import DMR, DMRConfig
-
-    return {"a2c": (A2C, A2CConfig), "curl": (CURL, CURLConfig), "ae": (AutoEncoder, AEConfig),
-            "deepmdp": (DeepMDP, DeepMDPConfig), "dmr": (DMR, DMRConfig), "ddm": (DDM, DDMConfig)}
-
-
-def _build_method(cfg: PretrainConfig, streams: dict[str, int], rgb: list[str], image_size, action_dim: int,
-                  device):
-    from mmds import encoders
-
-    kwargs = {"attention": False} if cfg.no_attention and cfg.encoder == "sagan" else {}
-    if cfg.method == "dmr" and cfg.encoder == "conv4":
-        kwargs["fuse"] = True  # DMR's co-feature branch reads the concatenated modalities
-    torch.manual_seed(cfg.seed)
-    if cfg.method == "ddm":  # per-modality trunks of the chosen architecture, dissected
-        enc = encoders.build("dissected", streams, image_size, trunk=cfg.encoder)
-    else:
-        enc = encoders.build(cfg.encoder, streams, image_size, **kwargs)
-    if cfg.method == "random":
-        from mmds.pretrain.random_encoder import RandomEncoder
-
-        return RandomEncoder(enc).to(device), None
-    cls, config_cls = _method_table()[cfg.method]
-    known = {f.name for f in dataclasses.fields(config_cls)}
-    bad = sorted(set(cfg.options) - known)
-    if bad:
-        raise MmdsError(f"unknown {cfg.method} option {bad[0]!r}: choose from {', '.join(sorted(known))}")
-    mcfg = config_cls(**cfg.options)
-    if cfg.lr is not None:
-        mcfg.lr = cfg.lr
-    if cfg.batch_size is not None:
-        mcfg.batch_size = cfg.batch_size
-    if hasattr(mcfg, "attention"):
-        mcfg.attention = not cfg.no_attention
-    if cfg.method == "a2c":
-        return cls(enc, streams, rgb, mcfg, seed=cfg.seed).to(device), mcfg
-    def build(sub_streams: dict[str, int], dim: int):  # a per-modality encoder with the co-feature's size
-        sub = encoders.build(cfg.encoder, sub_streams, image_size)
-        if sub.feature_dim != dim:
-            raise MmdsError(f"{cfg.method}: per-modality {cfg.encoder} encoders give {sub.feature_dim}-d features, "
-                            f"the co-feature encoder {dim}-d")
-        return sub
-
-    return cls(enc, mcfg, streams=streams, image_size=image_size, action_dim=action_dim, build=build).to(device), \
-        mcfg
 
 
 def pretrain(cfg: PretrainConfig, progress=None) -> dict:
@@ -144,7 +93,12 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     from mmds.datasets.cache import load_cache
     from mmds.datasets.layout import write_json_atomic
     from mmds.datasets.loader import BatchLoader, LoaderConfig
+    from mmds.pretrain.build import build_method, resolve_encoder
+    from mmds.pretrain.spread import holdout_episodes
 
+    arch = resolve_encoder(cfg.method, cfg.encoder, cfg.no_attention)
+    if not 0 <= cfg.holdout < 1:
+        raise MmdsError(f"--holdout must be in [0, 1), got {cfg.holdout}")
     if dist.main:
         load_cache(cfg.data)  # rank 0 builds the cache; the others wait, then open it
     dist.barrier()
@@ -154,11 +108,19 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     # the same normalised inputs the exported encoder will see; method augmentations come on top
     lcfg = LoaderConfig(streams=cfg.streams, frame_stack=cfg.frame_stack, kind="obs", pad=0,
                         seed=cfg.seed + 1000 * dist.rank, device=str(device))
-    loader = BatchLoader(cache, lcfg)
+    n_ep = len(cache.episode_bounds)
+    held = holdout_episodes(n_ep, cfg.holdout)
+    loader = BatchLoader(cache, lcfg, episodes=[e for e in range(n_ep) if e not in held])
     streams = {k: loader.channels(k) for k in loader.streams}
     rgb = [k for k in loader.streams if k not in loader.depth and k not in loader.event_keys]
     action_dim = int(np.prod(cache.arrays["action"].shape[1:])) if "action" in cache.arrays else 0
-    method, mcfg = _build_method(cfg, streams, rgb, loader.image_size, action_dim, device)
+    n_frames = int(sum(hi - lo for lo, hi in loader.bounds))
+    method, mcfg = build_method(cfg, streams, rgb, loader.image_size, action_dim, device, n_frames=n_frames)
+    warnings = list(getattr(method, "notes", []))
+    loader.cfg.mask_ratio = float(getattr(mcfg, "mask_ratio", 0.0) or 0.0)
+    if loader.cfg.mask_ratio and _recorded_occluded(cfg.data):
+        warnings.append(f"{cfg.method}: the dataset was recorded under occlusion; the loader's mask_ratio "
+                        f"{loader.cfg.mask_ratio} masks it again (--option mask_ratio=0 turns that off)")
     batch_size = getattr(mcfg, "batch_size", 256) if mcfg else 256
     if batch_size % dist.world:
         raise MmdsError(f"--batch-size {batch_size} does not split over {dist.world} processes")
@@ -174,7 +136,8 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
     bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and device.type == "cuda")
-    resolved = {"config": cfg.to_dict(), "method_config": dataclasses.asdict(mcfg) if mcfg else {},
+    resolved = {"config": cfg.to_dict(), "encoder": arch, "held_out_episodes": held,
+                "method_config": dataclasses.asdict(mcfg) if mcfg else {},
                 "loader": dataclasses.asdict(loader.cfg), "streams": streams, "image_size": list(loader.image_size),
                 "dataset_fingerprint": cache.meta["fingerprint"], "versions": versions(), "command": sys.argv,
                 "world_size": dist.world, "precision": "bf16" if bf16 else "fp32", "action_dim": action_dim}
@@ -268,16 +231,43 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                     normalisation=_normalisation(loader), dataset=str(Path(cfg.data).resolve()),
                     dataset_fingerprint=cache.meta["fingerprint"], steps=step)
     _plot_losses(out)
+    spread = _spread(cfg, cache, loader, held, enc, streams, rgb, action_dim, device)
+    if spread["collapsed"]:
+        warnings.append(f"feature spread {spread['relative']:.3g}x the fresh encoder's on {spread['on']}: the "
+                        "encoder's features barely change from frame to frame (collapsed); do not trust results "
+                        "built on it")
     wall = time.perf_counter() - t0
-    summary = {"method": cfg.method, "encoder": cfg.encoder, "steps": step, "seconds": round(wall, 2),
+    summary = {"method": cfg.method, "encoder": arch, "steps": step, "seconds": round(wall, 2),
                "out": str(out.resolve()), "encoder_path": str((out / "encoder").resolve()),
                "final": _last_metrics(out), "compute_seconds": round(compute, 2),
                "data_wait_seconds": round(loader.wait_seconds, 3),  # after the first (warm-up) batch
                "data_wait_fraction": round(loader.wait_seconds / max(compute, 1e-9), 4) if step else 0.0,
                "batches_waited_for": round(loader.wait_fraction, 3), "world_size": dist.world,
-               "replicas_in_sync": in_sync}
+               "replicas_in_sync": in_sync, "feature_spread": spread, "warnings": warnings}
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def _recorded_occluded(data: str) -> bool:
+    """Whether the dataset was recorded under an ``occlusion`` condition (mmds' own metadata)."""
+    from mmds.datasets.layout import read_mmds_json
+
+    c = ((read_mmds_json(Path(data)) or {}).get("config") or {})
+    return bool(c.get("occlusion")) or "occlusion" in str(c.get("condition") or "").split("+")
+
+
+def _spread(cfg, cache, loader, held, enc, streams, rgb, action_dim, device) -> dict:
+    """The exported encoder's feature spread on held-out frames vs a fresh build (same seed)."""
+    from mmds.datasets.loader import BatchLoader
+    from mmds.pretrain import spread
+    from mmds.pretrain.build import build_method
+
+    view = BatchLoader(cache, dataclasses.replace(loader.cfg, pad=0, hflip=0.0, vflip=0.0, color_jitter=0.0,
+                                                  mask_ratio=0.0, kind="obs", device="cpu"),
+                       episodes=held or None)  # none held out: every (training) episode
+    obs = view.frames(spread.evenly(view.valid))
+    fresh = build_method(cfg, streams, rgb, loader.image_size, action_dim, device)[0].export_encoder()
+    return spread.report(enc, fresh, obs, held)
 
 
 def _tensorboard(out: Path):

@@ -1,0 +1,77 @@
+"""``mmds eval --aux METHOD``: a representation method's losses trained jointly with SAC.
+
+DDM (Eq. 13: L_Q + L_pi + the DDM terms) and DMR (Algorithm 1) train their losses together with
+SAC from the first step; that is their paper protocol. Here the method's module *is* the agent's
+encoder: after each SAC update (whose critic loss trains the encoder, the actor seeing detached
+features), one step of the method's own loss on the same replay batch (un-augmented: the method
+augments as it does in pretraining) trains the encoder and the method's heads with the method's
+optimiser settings (two Adam optimisers share the encoder, as in the DDM and DMR releases and
+CURL). Two starting points:
+
+* ``--encoder scratch --aux M``: the method and its paper encoder are built fresh on the
+  environment's streams (the papers' protocol);
+* ``--encoder RUN/encoder --aux M``: the method is restored from the ``mmds pretrain`` run the
+  encoder was exported from (heads, momentum encoders, queues) and training continues online.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from mmds.errors import MmdsError, choose
+
+AUX_METHODS = ("a2c", "ae", "curl", "ddm", "deepmdp", "dmr")
+
+
+def _pretrain_config(method: str, options: dict, seed: int):
+    from mmds.pretrain.trainer import PretrainConfig
+
+    return PretrainConfig(method=method, encoder="auto", options=dict(options), seed=seed)
+
+
+def build_aux(method: str, source, action_dim: int, options: dict, seed: int, device):
+    """The method module whose ``export_encoder()`` becomes the agent's encoder (see module doc)."""
+    from mmds.pretrain.build import build_method
+
+    if method not in AUX_METHODS:
+        raise choose("--aux method", method, AUX_METHODS)
+    rgb = [f for f, n in source.normalisation.items() if n["kind"] == "rgb"]
+    if source.kind != "path":  # fresh: the method's own encoder on the environment's streams
+        streams = {f: c * source.frame_stack for f, c in source.streams.items()}
+        pcfg = _pretrain_config(method, options, seed)
+        m, mcfg = build_method(pcfg, streams, rgb, (source.size, source.size), action_dim, device)
+        m.cfg = mcfg
+        return m
+    run = Path(source.path).parent
+    if not (run / "checkpoint.pt").is_file() or not (run / "config.json").is_file():
+        raise MmdsError(f"--aux: {run} holds no pretraining checkpoint.pt / config.json next to the encoder "
+                        "(use --encoder scratch --aux METHOD to train the method jointly from the start)")
+    resolved = json.loads((run / "config.json").read_text())
+    # the resolved method config (e.g. A2C's queue as capped to the dataset) rebuilds the same modules
+    pcfg = _pretrain_config(resolved["config"]["method"], resolved.get("method_config") or {}, seed)
+    pcfg.encoder, pcfg.no_attention = resolved.get("encoder", resolved["config"]["encoder"]), \
+        bool(resolved["config"].get("no_attention"))
+    if pcfg.method != method:
+        raise MmdsError(f"--aux {method}: {run} was pretrained with {pcfg.method}; pass --aux {pcfg.method}")
+    if int(resolved["action_dim"]) != action_dim:
+        raise MmdsError(f"--aux: {run} was pretrained with {resolved['action_dim']}-d actions, the task has "
+                        f"{action_dim}")
+    m, mcfg = build_method(pcfg, resolved["streams"], rgb, tuple(resolved["image_size"]), action_dim, device)
+    m.load_state_dict(torch.load(run / "checkpoint.pt", map_location=device, weights_only=True)["model"])
+    m.cfg = mcfg
+    return m
+
+
+def aux_step(method, opt: torch.optim.Optimizer, batch: dict, weight: float, gen: torch.Generator) -> float:
+    """One step of the method's loss on ``batch`` (obs, next_obs, action, reward); returns the loss."""
+    loss, _ = method.loss(batch, gen)
+    opt.zero_grad(set_to_none=True)
+    (weight * loss).backward()
+    opt.step()
+    for hook in ("after_step", "after_batch"):
+        if hasattr(method, hook):
+            getattr(method, hook)()
+    return float(loss.item())
