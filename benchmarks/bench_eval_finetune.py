@@ -11,6 +11,7 @@ where mmds' update spends its time.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_eval_finetune.py [--batch-size 128] [--updates 8]
     MMDS_MALLOC=default ...   # the same with glibc's default allocator thresholds
+    ... --precision fp32      # mmds without bf16 autocast (auto: bf16 where the CPU has AMX / AVX-512 BF16)
 """
 
 from __future__ import annotations
@@ -135,6 +136,7 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=8)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--hidden", type=int, default=1024)
+    ap.add_argument("--precision", default="auto", help="mmds' SAC precision: auto, bf16 or fp32")
     args = ap.parse_args()
 
     from mmds import encoders
@@ -153,7 +155,7 @@ def main() -> None:
         for t in range(1, 200):
             replay.add(rng.uniform(-1, 1, A).astype(np.float32), float(rng.random()), 1.0, {RGB: frames[ep * 200 + t]})
     torch.manual_seed(0)
-    ours = SAC(50, A, SACConfig(batch_size=B, hidden=args.hidden),
+    ours = SAC(50, A, SACConfig(batch_size=B, hidden=args.hidden, precision=args.precision),
                encoders.build("conv4", {RGB: 3 * S}, (H, H)))
     theirs = DrQV2(3 * S, A, args.hidden)
     gen = torch.Generator().manual_seed(0)
@@ -179,7 +181,8 @@ def main() -> None:
 
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads; batch {B}, 3 x RGB 84x84, conv 4 x 32, MLP {args.hidden} x 2, "
-          f"malloc {'tuned (mmds.perf)' if tuned else 'default'}")
+          f"malloc {'tuned (mmds.perf)' if tuned else 'default'}; mmds {'bf16 autocast' if ours.bf16 else 'fp32'}, "
+          "channels-last encoder, fused Adam; DrQ-v2 fp32")
     rows = []
     for k in range(args.rounds):
         m, q = rate(mmds_update), rate(drqv2_update)
@@ -187,7 +190,7 @@ def main() -> None:
         print(f"round {k}: mmds {m:.2f} updates/s, DrQ-v2 {q:.2f} updates/s -> {m / q:.2f}x", flush=True)
     m, q = statistics.median(r[0] for r in rows), statistics.median(r[1] for r in rows)
     print(f"median: mmds {m:.2f} updates/s, DrQ-v2 {q:.2f}: {m / q:.2f}x "
-          f"(paired {statistics.median(a / b for a, b in rows):.2f}x; goal >= 1x)")
+          f"(paired {statistics.median(a / b for a, b in rows):.2f}x; goal >= 1.5x)")
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU]) as prof:

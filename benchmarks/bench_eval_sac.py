@@ -9,6 +9,7 @@ stacked images and re-encodes every sampled batch. Timed after the random-action
 (``--warmup`` steps) for ``--steps`` learning steps per round; medians over rounds, interleaved.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_eval_sac.py [--steps 125] [--sb3-steps 40] [--batch-size 128]
+        [--precision auto|bf16|fp32]   # mmds' SAC precision (auto: bf16 where the CPU has AMX / AVX-512 BF16)
 """
 
 from __future__ import annotations
@@ -41,14 +42,14 @@ def export_encoder(path: Path, size: int):
     return path
 
 
-def run_mmds(encoder: Path, out: Path, warmup: int, steps: int, batch: int) -> float:
+def run_mmds(encoder: Path, out: Path, warmup: int, steps: int, batch: int, precision: str = "auto") -> float:
     """Agent steps/s over the training episodes after the warm-up (each cartpole episode: 125 steps)."""
     from mmds.finetune import EvalConfig, evaluate
 
     frames = (warmup + steps) * 8
     evaluate(EvalConfig(encoder=str(encoder), env="dmc:cartpole-swingup", frames=frames, seeds=1,
                         eval_every=10**9, eval_episodes=1, out=str(out), device="cpu",
-                        options={"batch_size": batch, "seed_steps": warmup}))
+                        options={"batch_size": batch, "seed_steps": warmup, "precision": precision}))
     rows = [json.loads(x) for x in (out / "seed_0" / "train.jsonl").read_text().splitlines()]
     learning = [r for r in rows if r["frame"] > warmup * 8]
     return statistics.median(r["fps"] / 8 for r in learning)
@@ -130,19 +131,23 @@ def main() -> None:
     ap.add_argument("--sb3-steps", type=int, default=40, help="SB3 learning steps per round (it is slow)")
     ap.add_argument("--batch-size", type=int, default=128)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--precision", default="auto", help="mmds' SAC precision: auto, bf16 or fp32")
     args = ap.parse_args()
 
     import torch
+
+    from mmds.finetune.sac import native_bf16
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_eval_sac_"))
     try:
         enc = export_encoder(tmp / "encoder", 84)
         print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
               f"{torch.get_num_threads()} threads; cartpole-swingup RGB + depth 84x84, 3-frame stacks, frozen conv4, "
-              f"batch {args.batch_size}, MLP 1024x2")
+              f"batch {args.batch_size}, MLP 1024x2; mmds precision {args.precision} "
+              f"(bf16 native here: {native_bf16('cpu')}), SB3 fp32")
         ours, theirs, ratios = [], [], []
         for r in range(args.rounds):
-            a = run_mmds(enc, tmp / f"mmds{r}", args.warmup, args.steps, args.batch_size)
+            a = run_mmds(enc, tmp / f"mmds{r}", args.warmup, args.steps, args.batch_size, args.precision)
             b = run_sb3(enc, args.warmup, args.sb3_steps, args.batch_size)
             ours.append(a)
             theirs.append(b)
@@ -150,7 +155,7 @@ def main() -> None:
             print(f"round {r}: mmds {a:.2f} agent steps/s, stable-baselines3 {b:.2f} -> {a / b:.2f}x", flush=True)
         print(f"median: mmds {statistics.median(ours):.2f} steps/s, stable-baselines3 {statistics.median(theirs):.2f} "
               f"steps/s: {statistics.median(ours) / statistics.median(theirs):.2f}x "
-              f"(paired {statistics.median(ratios):.2f}x; goal >= 2x)")
+              f"(paired {statistics.median(ratios):.2f}x; goal >= 20x)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

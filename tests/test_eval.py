@@ -108,6 +108,33 @@ def test_sac_finetune_trains_the_encoder_through_the_critic_only():
     assert all(not p.requires_grad and p.grad is None for p in agent2.critic_target.parameters())
 
 
+@pytest.mark.parametrize("pixels", [False, True])
+def test_sac_bf16_update_matches_fp32_within_one_percent(pixels):
+    """bf16 autocast (encoder and hidden layers; outputs, losses and optimiser in float32): one
+    update's losses within 1% of float32's from the same weights and batch; acting stays float32."""
+    import copy
+
+    from mmds.finetune.sac import SAC, SACConfig
+
+    torch.manual_seed(0)
+    enc = encoders.build("conv4", {RGB: 9}, (64, 64)) if pixels else None
+    fp32 = SAC(50 if pixels else 100, 1, SACConfig(precision="fp32", actor_update_every=1), enc)
+    bf16 = copy.deepcopy(fp32)
+    bf16.cfg = SACConfig(precision="bf16", actor_update_every=1)
+    bf16.set_precision(True)
+    obs, nxt = ({RGB: torch.rand(64, 9, 64, 64)}, {RGB: torch.rand(64, 9, 64, 64)}) if pixels else \
+        (torch.randn(64, 100), torch.randn(64, 100))
+    batch = (obs, torch.rand(64, 1) * 2 - 1, torch.rand(64) * 10, torch.ones(64), nxt)
+    one = {RGB: obs[RGB][:1]} if pixels else obs[:1]
+    assert torch.equal(bf16.act(one, deterministic=True), fp32.act(one, deterministic=True))  # batch 1: fp32
+    a = fp32.update(*batch, gen=torch.Generator().manual_seed(1))
+    b = bf16.update(*batch, gen=torch.Generator().manual_seed(1))
+    for k in ("critic_loss", "actor_loss"):
+        assert b[k] == pytest.approx(a[k], rel=1e-2), k
+    with pytest.raises(MmdsError, match="unknown precision 'fp8'"):
+        SAC(100, 1, SACConfig(precision="fp8"))
+
+
 def test_ppo_finetune_trains_the_encoder_through_the_value_loss_only():
     from mmds.finetune.ppo import PPO, PPOConfig
 

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from mmds.encoders import module_key
-from mmds.encoders.inputs import InputNorm, channel_stats, is_events
+from mmds.encoders.inputs import InputNorm, channel_stats, folded_conv, is_events
 
 
 def drq_init(m: nn.Module) -> None:
@@ -56,8 +56,9 @@ class Conv4Trunk(nn.Module):
         self.apply(drq_init)
 
     def conv_features(self, x: torch.Tensor) -> torch.Tensor:
-        """The flattened conv output ``(B, n)`` (before the Linear -> LayerNorm -> tanh head)."""
-        return self.convs(self.norm(x)).flatten(1)
+        """The flattened conv output ``(B, n)`` (before the Linear -> LayerNorm -> tanh head); the
+        input normalisation is folded into the first (unpadded) convolution."""
+        return self.convs[1:](folded_conv(self.convs[0], self.norm, x)).flatten(1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.conv_features(x))

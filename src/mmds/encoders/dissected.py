@@ -24,7 +24,7 @@ from torch import nn
 
 from mmds.encoders import module_key
 from mmds.encoders.conv4 import drq_centre, drq_init
-from mmds.encoders.inputs import InputNorm, channel_stats
+from mmds.encoders.inputs import InputNorm, channel_stats, folded_conv
 
 TRUNKS = ("ddm", "conv4", "sagan")
 
@@ -52,7 +52,7 @@ class DDMTrunk(nn.Module):
         self.apply(drq_init)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.convs(self.norm(x)).flatten(1)
+        return self.convs[1:](folded_conv(self.convs[0], self.norm, x)).flatten(1)
 
 
 def _trunk(kind: str, key: str, channels: int, image_size, input_norm) -> tuple[nn.Module, int]:

@@ -39,6 +39,17 @@ def channel_stats(streams: dict[str, int], input_norm: dict | None, default_mean
     return torch.cat(means), torch.cat(stds)
 
 
+def folded_conv(conv: nn.Conv2d, norm: InputNorm, x: torch.Tensor) -> torch.Tensor:
+    """``conv(norm(x))`` with the normalisation folded into the kernel: for an unpadded convolution
+    ``W * ((x - m) / s) + b = (W / s) * x + (b - sum(W / s * m))`` exactly, one pass over the input
+    fewer (the input is the largest tensor of an encoder's forward pass)."""
+    if norm.identity or conv.padding != (0, 0) or conv.groups != 1:
+        return conv(norm(x))
+    w = conv.weight * norm.inv_std.view(1, -1, 1, 1)
+    b = conv.bias - (w * norm.mean.view(1, -1, 1, 1)).sum(dim=(1, 2, 3))
+    return nn.functional.conv2d(x, w, b, conv.stride, 0, conv.dilation)
+
+
 class InputNorm(nn.Module):
     """``x -> (x - mean) / std`` per channel of a ``(B, C, H, W)`` input (buffers, not weights)."""
 

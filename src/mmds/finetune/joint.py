@@ -65,9 +65,13 @@ def build_aux(method: str, source, action_dim: int, options: dict, seed: int, de
     return m
 
 
-def aux_step(method, opt: torch.optim.Optimizer, batch: dict, weight: float, gen: torch.Generator) -> float:
-    """One step of the method's loss on ``batch`` (obs, next_obs, action, reward); returns the loss."""
-    loss, _ = method.loss(batch, gen)
+def aux_step(method, opt: torch.optim.Optimizer, batch: dict, weight: float, gen: torch.Generator,
+             bf16: bool = False) -> float:
+    """One step of the method's loss on ``batch`` (obs, next_obs, action, reward); returns the loss.
+    ``bf16``: under bf16 autocast (as ``mmds pretrain --precision bf16``; weights stay float32)."""
+    device = next(iter(batch["obs"].values())).device.type
+    with torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
+        loss, _ = method.loss(batch, gen)
     opt.zero_grad(set_to_none=True)
     (weight * loss).backward()
     opt.step()

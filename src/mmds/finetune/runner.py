@@ -319,7 +319,8 @@ class _Run:
                  "reward": torch.from_numpy(b["reward"]).to(self.device)}
         from mmds.finetune.joint import aux_step
 
-        return aux_step(self.aux, self.aux_opt, batch, self.cfg.aux_weight, self.gen)
+        return aux_step(self.aux, self.aux_opt, batch, self.cfg.aux_weight, self.gen,
+                        bf16=bool(getattr(self.agent, "bf16", False)))
 
     # ---- evaluation -----------------------------------------------------------------------
     def evaluate(self, label: int) -> None:

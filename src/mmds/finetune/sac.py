@@ -9,6 +9,12 @@ features are cached in the replay buffer), or the module fine-tuned DrQ-style: r
 in DrQ-v2 the target critic reads the online encoder's features of o_t+1 (no target encoder: one
 encoder pass fewer per update). Defaults: DrQ (Kostrikov et al. 2020) Table 1.
 
+Speed (``benchmarks/bench_eval_*.py``): with ``precision="auto"`` on hardware with native bf16
+(CUDA, or CPUs with AMX / AVX-512 BF16) the encoder and the MLPs' hidden layers run under bf16
+autocast while every output layer, loss, target and optimiser state stays float32 (one update's
+losses agree with float32 within 1%, tested); the fine-tuned encoder runs channels-last; Adam is
+the fused kernel; the target update is one fused lerp.
+
 Losses (DrQ Eq. 2-3 with K = M = 1):
   y        = r + γ d (min_j Q'_j(h'_t+1, a') - α log π(a' | h_t+1)),   a' ~ π(h_t+1)
   L_critic = Σ_j (Q_j(h_t, a_t) - y)^2
@@ -26,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mmds.pretrain.augment import ema_update, random_shift
+from mmds.pretrain.augment import random_shift
 
 
 @dataclass
@@ -45,14 +51,61 @@ class SACConfig:
     shift_pad: int = 4
     replay_size: int = 100_000
     seed_steps: int = 1000  # agent steps of uniform random actions before learning
+    precision: str = "auto"  # auto (bf16 autocast where the hardware has it natively), bf16 or fp32
+
+
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def native_bf16(device: torch.device | str) -> bool:
+    """Whether ``device`` multiplies bf16 natively (CUDA with bf16; CPUs with AMX or AVX-512 BF16)."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return dev.type == "cpu" and (torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
+def resolve_precision(precision: str, device) -> bool:
+    """``--option precision=`` -> whether to autocast to bf16."""
+    if precision not in PRECISIONS:
+        from mmds.errors import choose
+
+        raise choose("precision", precision, PRECISIONS)
+    return precision == "bf16" or (precision == "auto" and native_bf16(device))
 
 
 def _trunk(feature_dim: int, out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(feature_dim, out), nn.LayerNorm(out), nn.Tanh())
 
 
-def _mlp(i: int, hidden: int, o: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(i, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, o))
+BF16_MIN_BATCH = 32  # acting (batch 1) stays float32: bf16 only pays off on training batches
+
+
+class MLP(nn.Sequential):
+    """Linear-ReLU-Linear-ReLU-Linear; with ``bf16`` the hidden layers of training batches run under
+    bf16 autocast and the output layer in float32 (the values TD targets and losses are made of)."""
+
+    def __init__(self, i: int, hidden: int, o: int):
+        super().__init__(nn.Linear(i, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, o))
+        self.bf16 = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.bf16 and len(x) >= BF16_MIN_BATCH):
+            h = self[3](self[2](self[1](self[0](x))))
+        return self[4](h.float())
+
+
+def _mlp(i: int, hidden: int, o: int) -> MLP:
+    return MLP(i, hidden, o)
+
+
+def adam(params, lr: float, **kw) -> torch.optim.Adam:
+    """Adam, the fused kernel where this torch has it for the parameters' device."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True, **kw)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=lr, **kw)
 
 
 class Actor(nn.Module):
@@ -104,14 +157,35 @@ class SAC(nn.Module):
             p.requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)))
         self.target_entropy = -float(action_dim)
+        self.set_precision(resolve_precision(cfg.precision, "cpu"))  # .to(device) resolves it again there
+        if encoder is not None:
+            encoder.to(memory_format=torch.channels_last)  # 1.2x faster convolutions on CPU (measured)
         critic_params = list(self.critic.parameters()) + (list(encoder.parameters()) if encoder is not None else [])
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.lr)
+        self.actor_opt = adam(self.actor.parameters(), lr=cfg.lr)
+        self.critic_opt = adam(critic_params, lr=cfg.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, betas=(0.5, 0.999))
         self.updates = 0
 
+    def to(self, *args, **kwargs):
+        """Move, then turn bf16 autocast on where the device has it natively (``precision``)."""
+        out = super().to(*args, **kwargs)
+        self.set_precision(resolve_precision(self.cfg.precision, self.log_alpha.device))
+        return out
+
+    def set_precision(self, bf16: bool) -> None:
+        self.bf16 = bf16
+        for m in self.modules():
+            if isinstance(m, MLP):
+                m.bf16 = bf16
+
     def features(self, obs) -> torch.Tensor:
-        return obs if self.encoder is None else self.encoder(obs)
+        if self.encoder is None:
+            return obs
+        bf16 = self.bf16 and len(next(iter(obs.values()))) >= BF16_MIN_BATCH
+        dtype = torch.bfloat16 if bf16 else torch.float32  # one pass: cast and channels-last together
+        obs = {k: v.to(dtype, memory_format=torch.channels_last) for k, v in obs.items()}
+        with torch.autocast(self.log_alpha.device.type, dtype=torch.bfloat16, enabled=bf16):
+            return self.encoder(obs).float()
 
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False, gen: torch.Generator | None = None) -> torch.Tensor:
@@ -148,7 +222,9 @@ class SAC(nn.Module):
             self.alpha_opt.step()
             m |= {"actor_loss": actor_loss.item(), "alpha": alpha.item(), "entropy": -logp.mean().item()}
         if self.updates % cfg.target_update_every == 0:
-            ema_update(self.critic_target, self.critic, cfg.critic_tau)
+            with torch.no_grad():  # critic_target <- (1 - tau) critic_target + tau critic, one fused call
+                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()),
+                                     cfg.critic_tau)
         self.updates += 1
         return m
 
