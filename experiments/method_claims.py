@@ -52,6 +52,8 @@ def _args():
     ap.add_argument("--pretrain-batch", type=int, default=64)
     ap.add_argument("--dataset-episodes", type=int, default=20)
     ap.add_argument("--dataset-steps", type=int, default=100)
+    ap.add_argument("--pretrain-precision", default="native",
+                    help="pretraining precision: native (bf16 where the hardware has it, as SAC's auto), bf16, fp32")
     ap.add_argument("--parallel", type=int, default=1, help="seeds run in this many processes")
     ap.add_argument("--device", default="auto")
     return ap.parse_args()
@@ -74,8 +76,12 @@ def _eval(args, out: Path, name: str, **kw) -> Path:
 
 def claim_a2c(args, out: Path) -> list[Path]:
     from mmds.datasets.collect import CollectConfig, collect
+    from mmds.finetune.sac import native_bf16
     from mmds.pretrain import PretrainConfig, pretrain
 
+    precision = args.pretrain_precision
+    if precision == "native":
+        precision = "bf16" if native_bf16("cuda" if args.device.startswith("cuda") else "cpu") else "fp32"
     data = out / "data"
     if not (data / "meta" / "info.json").is_file():
         collect(CollectConfig(out=str(data), env=args.task, episodes=args.dataset_episodes,
@@ -87,7 +93,8 @@ def claim_a2c(args, out: Path) -> list[Path]:
         if not (pre / "encoder" / "encoder.json").is_file():
             s = pretrain(PretrainConfig(method=method, data=str(data), encoder="sagan", no_attention=no_att,
                                         steps=args.pretrain_steps, batch_size=args.pretrain_batch, out=str(pre),
-                                        resume=pre.exists(), device=args.device, tensorboard=False))
+                                        resume=pre.exists(), device=args.device, precision=precision,
+                                        tensorboard=False))
             fs = s["feature_spread"]
             print(f"  pretrained {name}: feature spread {fs['relative']:.3g}x fresh ({fs['on']})", flush=True)
         runs.append(_eval(args, out, name, encoder=str(pre / "encoder"), mode="frozen",
