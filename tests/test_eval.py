@@ -236,6 +236,26 @@ def test_joint_protocol_from_scratch_trains_the_method_with_sac(tmp_path):
     assert json.loads((out / "summary.json").read_text())["label"] == "scratch+ddm (sac)"
 
 
+def test_joint_method_step_trains_encoder_and_heads_and_moves_its_targets():
+    """One `--aux dmr` step (from scratch) changes Phi_c, the noise encoders and the heads, and moves
+    the moving-average targets; offline-only options are refused."""
+    from mmds.finetune.joint import aux_optimizer, aux_step, build_aux
+    from mmds.finetune.observe import resolve
+
+    source = resolve("scratch", ("rgb", "events"), ("fixed",), 36, 2, 1.0, 0)
+    m = build_aux("dmr", source, 1, {}, 0, "cpu")
+    assert m.export_encoder().fuse and m.cfg.lr == 1e-4
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    obs = {f: torch.rand(8, c * 2, 36, 36) for f, c in source.streams.items()}
+    aux_step(m, aux_optimizer(m, 1.0), {"obs": obs, "next_obs": obs, "action": torch.rand(8, 1),
+                                        "reward": torch.rand(8)}, torch.Generator())
+    changed = {k.split(".")[0] for k, v in m.state_dict().items() if not torch.equal(before[k], v)}
+    assert changed == {"co", "noise", "decoders", "transition", "reward", "co_target", "noise_target"}
+    assert aux_optimizer(m, 0.5).param_groups[0]["lr"] == pytest.approx(5e-5)  # --aux-weight scales the lr
+    with pytest.raises(MmdsError, match="--aux-option mask_ratio only applies to offline pretraining"):
+        build_aux("ddm", source, 1, {"mask_ratio": 0.4}, 0, "cpu")
+
+
 def test_seeds_in_parallel_processes_match_sequential_ones(tmp_path):
     s = evaluate(_tiny(tmp_path, "par", encoder="state", seeds=2, parallel=2, frames=80, eval_every=80))
     assert s["seeds"] == [0, 1] and len(s["final_return"]["normal"]) == 2

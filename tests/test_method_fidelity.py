@@ -196,6 +196,34 @@ def test_dmr_contrastive_term_trains_the_co_encoder_from_the_first_step(real):
     assert out["dot"][0] < 1e-6 and out["dot"][1] < 1e-6, out
 
 
+def test_dmr_eq13_against_an_explicit_reference():
+    """Eq. 13 term by term on a tiny batch: positive f(z^c_t, z~^c_t) in its own denominator, and
+    negatives f(z^c_t, h~^i_k) for every modality i and every sample k, from the moving-average keys."""
+    from mmds.pretrain.dmr import DMR, DMRConfig
+
+    torch.manual_seed(0)
+    streams = {RGB: 3, EV: 2}
+    cfg = DMRConfig(w_rec=0.0, w_transition=0.0, w_reward=0.0)
+    m = DMR(encoders.build("conv4", streams, (36, 36), fuse=True), cfg, streams=streams, image_size=(36, 36),
+            action_dim=1, build=lambda sub, d: encoders.build("conv4", sub, (36, 36)))
+    with torch.no_grad():  # moving-average targets that differ from the online encoders
+        for p in list(m.co_target.parameters()) + list(m.noise_target.parameters()):
+            p.add_(0.05 * torch.randn_like(p))
+    obs = {RGB: torch.rand(3, 3, 36, 36), EV: torch.randn(3, 2, 36, 36)}
+    batch = {"obs": obs, "next_obs": obs, "action": torch.zeros(3, 1), "reward": torch.zeros(3)}
+    got = m.loss(batch, torch.Generator())[1]["contrastive"]
+    with torch.no_grad():
+        z, zt = m.co(obs), m.co_target(obs)
+        keys = [m.noise_target[k.replace(".", "__")]({k: obs[k]})[j] for k in streams for j in range(3)]
+        cos = torch.nn.functional.cosine_similarity
+        want = 0.0
+        for t in range(3):
+            pos = torch.exp(cos(z[t], zt[t], dim=0) / 0.1)
+            neg = sum(torch.exp(cos(z[t], h, dim=0) / 0.1) for h in keys)
+            want += float(-torch.log(pos / (pos + neg))) / 3
+    assert got == pytest.approx(want, rel=1e-4)
+
+
 def test_ddm_mutual_prediction_targets_carry_no_gradient():
     """Eq. 4's target side is without gradient: with F_2 silenced, L_mp reaches modality 2's trunk
     (F_1's input) but not modality 1's (only F_1's target)."""
@@ -261,4 +289,5 @@ def test_ddm_masking_one_stream_per_frame(real):
     streams_hit = rgb.flatten(2).any(2).float()
     assert 0.3 < float(streams_hit.mean()) < 0.7  # the stream is random
     torch.testing.assert_close(b["next_obs"][RGB][:, :6], b["obs"][RGB][:, 3:])  # shared frames, same masks
-    assert not torch.equal(b["obs"][RGB][:, 0:3], b["obs"][RGB][:, 3:6])
+    masks = rgb | depth  # independently at every time step: the frames of one stack differ in their masks
+    assert (masks[:, 0] != masks[:, 1]).flatten(1).any(1).float().mean() > 0.9

@@ -567,7 +567,8 @@ def eval_(
                                      "curl, ae, a2c. With --encoder scratch the method's own encoder starts fresh "
                                      "(the DDM / DMR papers' protocol); with an exported encoder (--mode "
                                      "finetune) its pretraining run continues online.")] = "",
-    aux_weight: Annotated[float, typer.Option("--aux-weight", help="Weight of the auxiliary losses.")] = 1.0,
+    aux_weight: Annotated[float, typer.Option("--aux-weight", help="Scales the --aux method's learning rate (it "
+                                              "has its own Adam, which a loss weight would not change).")] = 1.0,
     aux_option: Annotated[list[str], typer.Option("--aux-option", help="Option of the --aux method key=value "
                                                   "(repeatable), e.g. mask_ratio=0.")] = [],  # noqa: B006
     option: Annotated[list[str], typer.Option("--option", help="Agent option key=value (repeatable), e.g. "

@@ -65,6 +65,7 @@ def _trunk(kind: str, key: str, channels: int, image_size, input_norm) -> tuple[
     if kind == "conv4":
         enc = encoders.build("conv4", {key: channels}, image_size, input_norm=input_norm)
         t = enc.trunks[module_key(key)]
+        t.head = nn.Identity()  # only the conv maps are used: the branches replace conv4's own head
         with torch.no_grad():
             n = t.conv_features(torch.zeros(1, channels, *image_size)).shape[1]
         return _ConvFeatures(t), n

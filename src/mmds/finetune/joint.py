@@ -6,7 +6,10 @@ encoder: after each SAC update (whose critic loss trains the encoder, the actor 
 features), one step of the method's own loss on the same replay batch (un-augmented: the method
 augments as it does in pretraining) trains the encoder and the method's heads with the method's
 optimiser settings (two Adam optimisers share the encoder, as in the DDM and DMR releases and
-CURL). Two starting points:
+CURL; Eq. 13's single sum with unit weights would put both losses into one optimiser, where
+their scales would matter: here ``--aux-weight`` scales the method's learning rate). The batch is
+SAC's replay batch and DDM's masking is the environment's ``occlusion`` condition (the offline
+``batch_size`` / ``mask_ratio`` options are refused). Two starting points:
 
 * ``--encoder scratch --aux M``: the method and its paper encoder are built fresh on the
   environment's streams (the papers' protocol);
@@ -24,6 +27,9 @@ import torch
 from mmds.errors import MmdsError, choose
 
 AUX_METHODS = ("a2c", "ae", "curl", "ddm", "deepmdp", "dmr")
+#: method options that only shape offline batches: jointly, the replay batch is SAC's (``--option
+#: batch_size``) and DDM's masking is the environment's (``--condition occlusion``)
+OFFLINE_ONLY = ("batch_size", "mask_ratio", "updates_per_batch")
 
 
 def _pretrain_config(method: str, options: dict, seed: int):
@@ -38,6 +44,10 @@ def build_aux(method: str, source, action_dim: int, options: dict, seed: int, de
 
     if method not in AUX_METHODS:
         raise choose("--aux method", method, AUX_METHODS)
+    offline = sorted(set(options) & set(OFFLINE_ONLY))
+    if offline:
+        raise MmdsError(f"--aux-option {offline[0]} only applies to offline pretraining: jointly the batch is SAC's "
+                        "(--option batch_size=...) and DDM's masking is the environment's (--condition occlusion)")
     rgb = [f for f, n in source.normalisation.items() if n["kind"] == "rgb"]
     if source.kind != "path":  # fresh: the method's own encoder on the environment's streams
         streams = {f: c * source.frame_stack for f, c in source.streams.items()}
@@ -65,15 +75,20 @@ def build_aux(method: str, source, action_dim: int, options: dict, seed: int, de
     return m
 
 
-def aux_step(method, opt: torch.optim.Optimizer, batch: dict, weight: float, gen: torch.Generator,
-             bf16: bool = False) -> float:
+def aux_optimizer(method, weight: float) -> torch.optim.Adam:
+    """The method's own Adam. Adam is invariant to a loss's scale, so a loss weight would change
+    nothing here: ``--aux-weight`` scales the method's learning rate instead."""
+    return torch.optim.Adam(method.trainable(), lr=method.cfg.lr * weight)
+
+
+def aux_step(method, opt: torch.optim.Optimizer, batch: dict, gen: torch.Generator, bf16: bool = False) -> float:
     """One step of the method's loss on ``batch`` (obs, next_obs, action, reward); returns the loss.
     ``bf16``: under bf16 autocast (as ``mmds pretrain --precision bf16``; weights stay float32)."""
     device = next(iter(batch["obs"].values())).device.type
     with torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
         loss, _ = method.loss(batch, gen)
     opt.zero_grad(set_to_none=True)
-    (weight * loss).backward()
+    loss.backward()
     opt.step()
     for hook in ("after_step", "after_batch"):
         if hasattr(method, hook):

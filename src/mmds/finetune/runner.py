@@ -61,7 +61,7 @@ class EvalConfig:
     out: str = "runs/eval"
     resume: bool = False
     aux: str = ""  # a method trained jointly with SAC (mmds.finetune.joint): ddm, dmr, deepmdp, curl, ...
-    aux_weight: float = 1.0
+    aux_weight: float = 1.0  # scales the --aux method's learning rate (its own Adam: a loss weight would not)
     aux_options: dict = field(default_factory=dict)  # the method's options (its --option k=v)
     options: dict = field(default_factory=dict)  # agent options (SACConfig / PPOConfig fields)
 
@@ -263,12 +263,12 @@ class _Run:
         self.action_dim = int(np.prod(self.action_space.shape))
         self.aux = self.aux_opt = None
         if cfg.aux:  # the method's own module is the agent's encoder: both losses train one set of weights
-            from mmds.finetune.joint import build_aux
+            from mmds.finetune.joint import aux_optimizer, build_aux
 
             torch.manual_seed(seed)
             self.aux = build_aux(cfg.aux, source, self.action_dim, cfg.aux_options, seed, self.device)
             source.encoder = self.aux.export_encoder()
-            self.aux_opt = torch.optim.Adam(self.aux.trainable(), lr=self.aux.cfg.lr)
+            self.aux_opt = aux_optimizer(self.aux, cfg.aux_weight)
         self.feat = _Features(source, self.finetune, self.device)
         self.source = source
         self.state_dim = int(probe.observation_space["state"].shape[0])
@@ -319,8 +319,7 @@ class _Run:
                  "reward": torch.from_numpy(b["reward"]).to(self.device)}
         from mmds.finetune.joint import aux_step
 
-        return aux_step(self.aux, self.aux_opt, batch, self.cfg.aux_weight, self.gen,
-                        bf16=bool(getattr(self.agent, "bf16", False)))
+        return aux_step(self.aux, self.aux_opt, batch, self.gen, bf16=bool(getattr(self.agent, "bf16", False)))
 
     # ---- evaluation -----------------------------------------------------------------------
     def evaluate(self, label: int) -> None:
@@ -403,7 +402,8 @@ class _Run:
             final[c] = last[-1]["return_mean"] if last else None
         summary = {"seed": self.seed, "frames": self.frame, "episodes": self.episode, "final_return": final,
                    "seconds": round(time.perf_counter() - self.t0, 1), "encoder_kind": self.source.kind,
-                   "trained_encoder": self.finetune, "action_repeat": self.action_repeat}
+                   "trained_encoder": self.finetune, "action_repeat": self.action_repeat,
+                   "precision": "bf16" if getattr(self.agent, "bf16", False) else "fp32"}
         write_json_atomic(self.folder / "summary.json", summary)
         return summary
 

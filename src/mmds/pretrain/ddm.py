@@ -16,9 +16,10 @@ Eq. 4's other-modality feature alike. With a trainable target Eq. 4 is solved by
 the authors' release detaches it too. Next-step targets come from the online encoder (no target
 network, as in the release). Heads F_i, G_i, P_i and R are two fully connected layers with a
 ReLU after the first (Appendix B.1; 512 hidden units as in the release). Norms are per sample,
-averaged over the batch. Training batches carry DDM's masking (Sec. 4.1 / Table A4: at every
-time step one random modality loses a random ``mask_ratio`` = 20% rectangle; the loader's
-``mask_ratio``). Exported encoder: the merged representation z_t.
+averaged over the batch. Offline, training batches carry DDM's masking (Sec. 4.1 / Table A4: at
+every time step one random modality loses a random ``mask_ratio`` = 20% rectangle; the loader's
+``mask_ratio``); trained jointly with SAC (``mmds eval --aux ddm``) the masking is the
+environment's ``--condition occlusion``, as in the paper. Exported encoder: the merged z_t.
 """
 
 from __future__ import annotations

@@ -11,19 +11,20 @@ fusion), and one noise encoder Phi_i per modality (stream). With z^c = Phi_c(o),
     f(a, b) = exp(sim(a, b) / tau), tau = 0.1
 
 D_i reconstructs o^i from the batch's mean frame (it predicts the deviation from it; as for the
-``ae`` baseline: fitting the scene's mean frame first drives every sample's gradient the same
-way and flattens the co-features, measured). ``~`` marks moving-average targets (tau_ema =
-0.05, the release's) of Phi_c and Phi_i, as Eq. 13 says; Eq. 11's next co-feature z^c_t+1 is
-the online encoder's, without gradient (the paper writes no ``~`` there; the release does the
-same). Eq. 13's negatives compare the query z^c_t with the
-noise keys of every sample k of the batch (a B x dB logit matrix): Fig. 7 shows exactly this
-matrix ("each row ... similarities between the co-feature and itself, RGB noise, and DVS noise",
-over the 32 samples of K), and the release builds it; the typeset z^c_k would give every sample
-the same denominator. ``sim`` is the cosine similarity by default (the release's; the literal dot
-product, ``similarity="dot"``, saturates: with conv4's 50-d features <z, z~>/0.1 reaches hundreds,
-the loss is 0 and has no gradient from the first step). Computed through logsumexp; its gradient
-reaches Phi_c (the release detaches it, so its contrastive term never trained an encoder; tested
-here). Loss: L_D + L_P + L_R + L_C with unit weights (options). Exported encoder: Phi_c.
+``ae`` baseline: fitting the scene's mean frame first drives every sample's gradient the same way
+and flattens the co-features, measured). ``~`` marks moving-average targets (tau_ema = 0.05, the
+release's) of Phi_c and Phi_i, as Eq. 13 says; Eq. 11's next co-feature z^c_t+1 is the online
+encoder's, without gradient (the paper writes no ``~`` there; the release does the same). Eq. 13's
+negatives compare the query z^c_t with the noise keys of every sample k of the batch (a B x dB
+logit matrix): Fig. 7's similarity matrix has rows of one co-feature against every sample's noise
+("each row ... similarities between the co-feature and itself, RGB noise, and DVS noise", over the
+32 samples of K; its co-feature vs co-feature block is not part of the loss), and the release
+builds the same logits; the typeset z^c_k would give every sample the same denominator. ``sim`` is
+the cosine similarity by default (the release's; the literal dot product, ``similarity="dot"``,
+saturates: with conv4's 50-d features <z, z~>/0.1 reaches hundreds, the loss is 0 and has no
+gradient from the first step). Computed through logsumexp; its gradient reaches Phi_c (the release
+detaches it, so its contrastive term never trained an encoder; tested here). Loss: L_D + L_P + L_R
++ L_C with unit weights (options). Exported encoder: Phi_c.
 """
 
 from __future__ import annotations
