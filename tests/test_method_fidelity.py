@@ -43,12 +43,16 @@ def _rebuilt(run, device="cpu"):
 def _env_observations(root, cache, episode: int, bins: int):
     """The episode's frames as the environment hands them to `mmds eval`: RGB (H, W, 3) uint8, depth
     (H, W) metres, events as a raw (bins, H, W) voxel grid of the frame's interval."""
+    from lerobot.datasets.depth_utils import dequantize_depth
+
     from mmds.datasets.sidecar import read_events, sidecar_path
     from mmds.sensors.representations import voxel_grid
 
     lo, hi = (int(v) for v in cache.episode_bounds[episode])
-    metres = BatchLoader(cache, LoaderConfig(streams=(DEPTH,), frame_stack=1, pad=0))
-    clip = metres.depth[DEPTH]["clip"]
+    p = cache.depth_params(DEPTH)  # metres straight from the stored codes, not through the loader
+    codes = torch.from_numpy(np.asarray(cache.arrays[DEPTH][lo:hi]).astype(np.float32))
+    metres = dequantize_depth(codes, depth_min=p["depth_min"], depth_max=p["depth_max"], shift=p["shift"],
+                              use_log=p["use_log"], output_unit="m", output_tensor=True).numpy()[:, 0]
     ev, fi = read_events(sidecar_path(root, "fixed", episode))
     t = np.asarray(cache.arrays["t_ns"]).ravel().astype(np.int64)
     period = int(np.median(np.diff(t[lo:hi])))
@@ -56,28 +60,31 @@ def _env_observations(root, cache, episode: int, bins: int):
     for f, g in enumerate(range(lo, hi)):
         t0 = t[g] - period if f == 0 else t[g - 1]
         out.append({"images.fixed": np.moveaxis(np.asarray(cache.arrays[RGB][g]), 0, -1),
-                    "images.fixed_depth": metres.frames(np.array([g]))[DEPTH][0, 0].numpy() * clip,
+                    "images.fixed_depth": metres[f].astype(np.float32),
                     "events.fixed": voxel_grid(ev[fi == f], bins, 64, 64, int(t0), int(t[g])),
                     "state": np.zeros(5, np.float32)})
     return list(range(lo, hi)), out
 
 
-def _eval_path_features(encoder_dir, observations):
-    """Features of `mmds eval`'s observation path: resolve -> ObservationPipe -> to_inputs -> encoder."""
+def _eval_path_features(encoder_dir, observations, alter=None, reverse_stack=False):
+    """Features of `mmds eval`'s observation path: resolve -> ObservationPipe -> to_inputs -> encoder
+    (``alter(source)`` / ``reverse_stack``: the negative controls)."""
     from mmds.finetune.observe import ObservationPipe, resolve, to_inputs
 
     source = resolve(str(encoder_dir), (), (), 64, 3, 1.0, 0)
+    if alter:
+        alter(source)
     pipe, feats = ObservationPipe(source), []
     with torch.no_grad():
         for i, obs in enumerate(observations):
             pipe.reset(obs) if i == 0 else pipe.push(obs)
-            x = to_inputs({k: v[None] for k, v in pipe.current().items()}, "cpu")
-            feats.append(source.encoder(x)[0])
+            stacks = {k: (v[::-1].copy() if reverse_stack else v)[None] for k, v in pipe.current().items()}
+            feats.append(source.encoder(to_inputs(stacks, "cpu"))[0])
     return torch.stack(feats)
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_exported_encoder_sees_in_eval_what_training_saw(method, real, tmp_path):
+def test_exported_encoder_sees_in_eval_what_training_saw(method, real, tmp_path, monkeypatch):
     """The trainer's own module, on the training loader's frames (augmentations off), computes the
     same features as the exported encoder loaded by `mmds eval` on the same frames handed over as
     environment observations (RGB uint8, depth in metres, raw event voxel grids)."""
@@ -94,9 +101,19 @@ def test_exported_encoder_sees_in_eval_what_training_saw(method, real, tmp_path)
     with torch.no_grad():
         trained = m.export_encoder()(loader.frames(np.array(idx)))
     evaluated = _eval_path_features(run / "encoder", observations)
-    scale = float(trained.abs().max())
-    # depth and event frames are stored as float16 in the evaluation's frame stacks: tolerance 1%
-    assert float((trained - evaluated).abs().max()) <= 1e-2 * max(scale, 1.0), method
+    scale = max(float(trained.abs().max()), 1.0)
+    # depth and event frames are stored as float16 in the evaluation's frame stacks: tolerance 1% of the scale
+    assert float((trained - evaluated).abs().max()) <= 1e-2 * scale, method
+    if method == "curl":  # negative controls: each of these mistakes moves the features far beyond the tolerance
+        def off(**kw):
+            return float((_eval_path_features(run / "encoder", observations, **kw) - trained).abs().max())
+
+        assert off(alter=lambda s: s.normalisation[DEPTH].update(clip=2 * s.normalisation[DEPTH]["clip"])) > 0.05
+        assert off(reverse_stack=True) > 0.05  # frames newest first
+        from mmds.finetune import observe
+
+        monkeypatch.setattr(observe, "e2vid", lambda grid: grid)  # event grids without E2VID's normalisation
+        assert off() > 0.05
     if method == "a2c":  # the check can fail: without Table 1's Normalize inside, features move far off
         bare = encoders.build("sagan", resolved["streams"], (64, 64))
         bare.load_state_dict(m.export_encoder().state_dict())

@@ -211,15 +211,23 @@ def test_cli_pretrain_and_probe_errors(data, tmp_path):
     assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path):
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(data, tmp_path, monkeypatch):
+    from mmds.pretrain.a2c import A2C
+
     kw = dict(method="a2c", data=str(data), encoder="conv4", batch_size=8, frame_stack=1, checkpoint_every=1,
-              out=str(tmp_path / "n"))
-    pretrain(PretrainConfig(steps=2, options={"queue_size": 16, "updates_per_batch": 1}, **kw))
+              out=str(tmp_path / "n"), options={"queue_size": 16, "updates_per_batch": 1})
+    pretrain(PretrainConfig(steps=2, **kw))
+    loss = A2C.loss
+    monkeypatch.setattr(A2C, "loss", lambda self, b, g: (lambda r: (r[0] * float("nan"), r[1]))(loss(self, b, g)))
     with pytest.raises(MmdsError, match=r"loss became nan at step 2.*checkpoint\.pt"):
-        pretrain(PretrainConfig(steps=4, resume=True, options={"queue_size": 16, "updates_per_batch": 1,
-                                                               "temperature": 0.0}, **kw))
+        pretrain(PretrainConfig(steps=4, resume=True, **kw))
     ck = torch.load(tmp_path / "n" / "checkpoint.pt", weights_only=False)
     assert ck["step"] == 2 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
+    monkeypatch.setattr(A2C, "loss", loss)
+    with pytest.raises(MmdsError, match=r"--resume: .* was trained with --seed 0, not 1"):
+        pretrain(PretrainConfig(steps=4, resume=True, **dict(kw, seed=1)))
+    with pytest.raises(MmdsError, match=r"was trained with --options"):
+        pretrain(PretrainConfig(steps=4, resume=True, **dict(kw, options={"queue_size": 8})))
 
 
 def test_kill_9_then_resume_gives_the_uninterrupted_result(data, tmp_path):

@@ -109,8 +109,9 @@ def demo(
     out.print(f"video:         {summary['video']}")
     if "encoder" in summary:
         fs = summary["feature_spread"]
-        out.print(f"encoder:       {summary['encoder']} (feature spread {fs['relative']:.3g}x the fresh encoder's "
-                  f"on {fs['on']}{', COLLAPSED' if fs['collapsed'] else ''})")
+        flag = ", COLLAPSED" if fs["collapsed"] else ""
+        out.print(f"encoder:       {summary['encoder']} (feature spread {fs['relative']:.3g}x the fresh encoder's, "
+                  f"direction {fs['relative_direction']:.3g}x, on {fs['on']}{flag})")
         for w in summary["pretrain_warnings"]:
             console.print(f"[bold yellow]warning:[/] {w}")
         out.print(f"report:        {summary['report']}")
@@ -348,8 +349,8 @@ def pretrain(
               + (f", {summary['world_size']} processes" if summary["world_size"] > 1 else ""))
     fs = summary["feature_spread"]
     colour = "red" if fs["collapsed"] else "green"
-    out.print(f"feature spread: [bold {colour}]{fs['relative']:.3g}x[/] the fresh encoder's on {fs['frames']} "
-              f"{fs['on']} (collapse below 0.1x)")
+    out.print(f"feature spread: [bold {colour}]{fs['relative']:.3g}x[/] the fresh encoder's (direction "
+              f"{fs['relative_direction']:.3g}x) on {fs['frames']} frames of {fs['on']} (collapse below 0.1x)")
     for w in summary["warnings"]:
         console.print(f"[bold yellow]warning:[/] {w}")
     out.print(f"encoder: {summary['encoder_path']}")

@@ -244,8 +244,10 @@ def _make_env(cfg: EvalConfig, source: Source, condition: str, seed: int):
     from mmds.envs.dmc import DMCMultiModalEnv
 
     mods = tuple(dict.fromkeys((*source.modalities, "state")))
+    bins = [int(n["bins"]) for n in source.normalisation.values() if n.get("kind") == "events" and "bins" in n]
     return DMCMultiModalEnv(cfg.env, modalities=mods, cameras=list(source.cameras) or None, size=source.size,
-                            condition=condition, seed=seed, action_repeat=cfg.action_repeat, profile=cfg.profile)
+                            condition=condition, seed=seed, action_repeat=cfg.action_repeat, profile=cfg.profile,
+                            event_bins=bins[0] if bins else 5)  # the voxel grid the encoder was trained on
 
 
 class _Run:

@@ -230,10 +230,16 @@ class SAC(nn.Module):
 
     def optim_state(self) -> dict:
         return {"actor": self.actor_opt.state_dict(), "critic": self.critic_opt.state_dict(),
-                "alpha": self.alpha_opt.state_dict(), "updates": self.updates}
+                "alpha": self.alpha_opt.state_dict(), "updates": self.updates, "bf16": self.bf16}
 
     def load_optim_state(self, s: dict) -> None:
-        self.actor_opt.load_state_dict(s["actor"])
-        self.critic_opt.load_state_dict(s["critic"])
-        self.alpha_opt.load_state_dict(s["alpha"])
+        """Restore the optimisers (and the precision the run trained with, so a resumed run on other
+        hardware keeps it)."""
+        for opt, key in ((self.actor_opt, "actor"), (self.critic_opt, "critic"), (self.alpha_opt, "alpha")):
+            opt.load_state_dict(s[key])
+            for p, st in opt.state.items():  # the fused kernel walks memory: moments in the weights' layout
+                for k, v in st.items():
+                    if torch.is_tensor(v) and v.shape == p.shape and v.stride() != p.stride():
+                        st[k] = torch.empty_like(p).copy_(v)
         self.updates = int(s["updates"])
+        self.set_precision(bool(s.get("bf16", self.bf16)))

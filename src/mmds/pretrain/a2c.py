@@ -15,8 +15,10 @@ Augmentations (Table 1): horizontal and vertical flips (p = 0.5), random resized
 ones are drawn once per view and applied to every aligned stream (RGB, depth, events) alike.
 Table 1's last transform, the ImageNet ``Normalize`` of RGB, is deterministic: it is part of the
 encoder (``input_norm``, built by the trainer), so the exported query encoder applies it too.
-The queue never holds more keys than the dataset has distinct frames (more would be keys of
-the positive's own frame, i.e. false negatives). Defaults from Sec. 4: batch 256, Adam with
+Queued keys of the query's own dataset frame are masked out of the negatives (they are false
+negatives: a small dataset's queue soon holds older keys of every frame), and the queue never
+holds more keys than the dataset has distinct frames. Views are drawn once per batch and kept for
+its updates (Sec. 3.1.1: each image is augmented twice and the pair stored). Defaults from Sec. 4: batch 256, Adam with
 learning rate 0.01, each batch used for ten updates. ``attention=False`` is the paper's
 "attention-removed A2C".
 """
@@ -71,7 +73,9 @@ class A2C(nn.Module):
         gen = torch.Generator().manual_seed(seed)
         queue = F.normalize(torch.randn(cfg.queue_size, dim, generator=gen), dim=1)
         self.register_buffer("queue", queue)
+        self.register_buffer("queue_frame", torch.full((cfg.queue_size,), -1, dtype=torch.long))  # -1: none
         self.register_buffer("queue_ptr", torch.zeros(1, dtype=torch.long))
+        self._views_of = None
 
     def trainable(self):
         return list(self.encoder_q.parameters()) + list(self.head_q.parameters())
@@ -84,8 +88,9 @@ class A2C(nn.Module):
         scale = torch.empty(B).uniform_(*self.cfg.crop_scale, generator=gen)
         log_r = torch.empty(B).uniform_(math.log(3 / 4), math.log(4 / 3), generator=gen)
         ratio = torch.exp(log_r)
-        sw = torch.sqrt(scale * ratio).clamp(max=1.0)  # crop width / image width
-        sh = torch.sqrt(scale / ratio).clamp(max=1.0)
+        # torchvision's RandomResizedCrop: area = scale * H * W with aspect w / h = ratio, in pixels
+        sw = torch.sqrt(scale * ratio * H / W).clamp(max=1.0)  # crop width / image width
+        sh = torch.sqrt(scale / ratio * W / H).clamp(max=1.0)
         cx = (torch.rand(B, generator=gen) * 2 - 1) * (1 - sw)
         cy = (torch.rand(B, generator=gen) * 2 - 1) * (1 - sh)
         flip_x = torch.where(torch.rand(B, generator=gen) < 0.5, -1.0, 1.0)
@@ -106,34 +111,40 @@ class A2C(nn.Module):
 
     @staticmethod
     def _colour(x: torch.Tensor, gray: torch.Tensor, jitter: torch.Tensor) -> torch.Tensor:
-        """Colour jitter (brightness, contrast, saturation, hue shift) + grayscale, on stacked RGB
-        frames (B, 3S, H, W) in [0, 1] (the encoder normalises them afterwards)."""
+        """Table 1's order: random grayscale, then colour jitter (brightness, contrast, saturation,
+        hue; each clamped to [0, 1] as torchvision's adjust_* do), on stacked RGB frames
+        (B, 3S, H, W) in [0, 1] (the encoder normalises them afterwards)."""
         B, C, H, W = x.shape
         f = x.view(B, C // 3, 3, H, W)
+        f = torch.where(gray.view(B, 1, 1, 1, 1), _gray(f).expand_as(f), f)  # RandomGrayscale
         b, c, s, h = (jitter[:, i].view(B, 1, 1, 1, 1) for i in range(4))
-        f = f * (1 + b)
-        lum = (0.299 * f[:, :, 0] + 0.587 * f[:, :, 1] + 0.114 * f[:, :, 2]).unsqueeze(2)
-        f = (f - lum.mean(dim=(3, 4), keepdim=True)) * (1 + c) + lum.mean(dim=(3, 4), keepdim=True)
-        f = (f - lum) * (1 + s) + lum
-        f = _hue_rotate(f, h * torch.pi * 2)  # hue in fractions of the colour circle
-        f = f.clamp(0, 1)
-        lum = (0.299 * f[:, :, 0] + 0.587 * f[:, :, 1] + 0.114 * f[:, :, 2]).unsqueeze(2)
-        f = torch.where(gray.view(B, 1, 1, 1, 1), lum.expand_as(f), f)
+        f = (f * (1 + b)).clamp(0, 1)  # brightness
+        mean = _gray(f).mean(dim=(3, 4), keepdim=True)
+        f = ((f - mean) * (1 + c) + mean).clamp(0, 1)  # contrast: towards the grayscale mean
+        g = _gray(f)
+        f = ((f - g) * (1 + s) + g).clamp(0, 1)  # saturation: towards the current image's grayscale
+        f = _hue_rotate(f, h * torch.pi * 2).clamp(0, 1)  # hue in fractions of the colour circle
         return f.reshape(B, C, H, W)
 
     # ---- the loss ---------------------------------------------------------------------------
     def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:
-        view_q = self.augment(batch["obs"], gen)
-        view_k = self.augment(batch["obs"], gen)
+        if self._views_of is not batch["obs"]:  # Sec. 3.1.1: each image augmented twice, the pair kept
+            self._views = (self.augment(batch["obs"], gen), self.augment(batch["obs"], gen))  # for its updates
+            self._views_of = batch["obs"]
+        view_q, view_k = self._views
         q = F.normalize(self.head_q(self.encoder_q(view_q)), dim=1)
         with torch.no_grad():
             k = F.normalize(self.head_k(self.encoder_k(view_k)), dim=1)
         l_pos = (q * k).sum(1, keepdim=True)  # (B, 1): q . k+
         l_neg = q @ self.queue.clone().T  # (B, K-1)
-        logits = torch.cat([l_pos, l_neg], dim=1) / self.cfg.temperature
+        index = batch.get("index")  # dataset frame of each sample: a queued key of the same frame is no negative
+        if index is not None:
+            l_neg = l_neg.masked_fill(index.to(q.device)[:, None] == self.queue_frame[None], float("-inf"))
+        logits = torch.cat([l_pos, l_neg.to(l_pos.dtype)], dim=1) / self.cfg.temperature
         labels = torch.zeros(len(q), dtype=torch.long, device=q.device)
         loss = F.cross_entropy(logits, labels)  # Eq. 1
         self._last_keys = k
+        self._last_index = index.to(q.device) if index is not None else torch.full((len(q),), -1, device=q.device)
         acc = (logits.argmax(1) == 0).float().mean()
         return loss, {"loss": loss.item(), "contrastive_acc": acc.item()}
 
@@ -152,10 +163,16 @@ class A2C(nn.Module):
         ptr = int(self.queue_ptr)
         idx = (torch.arange(n, device=k.device) + ptr) % K
         self.queue[idx] = k.to(self.queue.dtype)  # keys are bf16 under autocast; the queue stays fp32
+        self.queue_frame[idx] = self._last_index.long()
         self.queue_ptr[0] = (ptr + n) % K
 
     def export_encoder(self) -> nn.Module:
         return self.encoder_q
+
+
+def _gray(f: torch.Tensor) -> torch.Tensor:
+    """ITU-R 601 luma of (B, S, 3, H, W) frames, (B, S, 1, H, W) (torchvision's rgb_to_grayscale)."""
+    return (0.299 * f[:, :, 0] + 0.587 * f[:, :, 1] + 0.114 * f[:, :, 2]).unsqueeze(2)
 
 
 def _hue_rotate(f: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:

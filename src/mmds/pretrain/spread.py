@@ -55,10 +55,18 @@ def spread(feats: torch.Tensor) -> float:
 
 
 def report(trained: torch.nn.Module, fresh: torch.nn.Module, obs: dict[str, torch.Tensor], held_out: list[int]) -> dict:
-    """The summary's ``feature_spread`` entry for a trained encoder and its fresh initialisation."""
-    s, s0 = spread(features(trained, obs)), spread(features(fresh, obs))
+    """The summary's ``feature_spread`` entry for a trained encoder and its fresh initialisation:
+    the spread of the features (``relative``: below :data:`COLLAPSE_THRESHOLD` they are
+    ``collapsed``) and of the L2-normalised features (``relative_direction``: below the threshold
+    a constant offset dominates their direction, ``offset_dominated``, which a grown scale would
+    otherwise hide and which a LayerNorm after a Linear layer, as SAC's trunk, does not remove)."""
+    f, f0 = features(trained, obs), features(fresh, obs)
+    s, s0 = spread(f), spread(f0)
+    d, d0 = spread(torch.nn.functional.normalize(f, dim=1)), spread(torch.nn.functional.normalize(f0, dim=1))
     rel = s / s0 if s0 > 0 else float("inf")
+    rel_dir = d / d0 if d0 > 0 else float("inf")
     return {"spread": round(s, 6), "fresh": round(s0, 6), "relative": round(rel, 4),
-            "frames": len(next(iter(obs.values()))), "held_out_episodes": held_out,
+            "relative_direction": round(rel_dir, 4), "frames": len(f), "held_out_episodes": held_out,
             "on": "held-out episodes" if held_out else "training frames (fewer than 3 episodes)",
-            "collapsed": bool(rel < COLLAPSE_THRESHOLD)}
+            "collapsed": bool(rel < COLLAPSE_THRESHOLD),
+            "offset_dominated": bool(rel_dir < COLLAPSE_THRESHOLD)}

@@ -143,8 +143,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                 "world_size": dist.world, "precision": "bf16" if bf16 else "fp32", "action_dim": action_dim}
     if cfg.resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
-        if ck["config"]["method"] != cfg.method or ck["config"]["encoder"] != cfg.encoder:
-            raise MmdsError(f"--resume: {out} was trained with {ck['config']['method']}/{ck['config']['encoder']}")
+        _check_resume(ck, cfg, out, cache.meta["fingerprint"])
         method.load_state_dict(ck["model"])
         if opt is not None:
             opt.load_state_dict(ck["optimizer"])
@@ -167,7 +166,8 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
         tmp = ckpt_path.with_name("checkpoint.pt.tmp")
         torch.save({"model": method.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
                     "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                    "loader_rng": data_position, "ranks": ranks, "config": cfg.to_dict()}, tmp)
+                    "loader_rng": data_position, "ranks": ranks, "config": cfg.to_dict(),
+                    "dataset_fingerprint": cache.meta["fingerprint"]}, tmp)
         tmp.replace(ckpt_path)
 
     loss_fn = getattr(method, "loss", None)  # the random baseline has none
@@ -210,6 +210,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                     progress(1)
             if dist.active and getattr(method, "_last_keys", None) is not None:
                 method._last_keys = dist.gather_cat(method._last_keys)  # every rank's keys into the queue
+                method._last_index = dist.gather_cat(method._last_index)  # and the frames they are of
             if hasattr(method, "after_batch"):
                 method.after_batch()
             if step % cfg.checkpoint_every < updates_per_batch or step >= cfg.steps:
@@ -236,6 +237,10 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
         warnings.append(f"feature spread {spread['relative']:.3g}x the fresh encoder's on {spread['on']}: the "
                         "encoder's features barely change from frame to frame (collapsed); do not trust results "
                         "built on it")
+    elif spread["offset_dominated"]:
+        warnings.append(f"the direction of the features spreads {spread['relative_direction']:.3g}x the fresh "
+                        f"encoder's on {spread['on']}: a constant offset dominates them (a Linear -> LayerNorm "
+                        "downstream, as SAC's trunk, has to learn to remove it)")
     wall = time.perf_counter() - t0
     summary = {"method": cfg.method, "encoder": arch, "steps": step, "seconds": round(wall, 2),
                "out": str(out.resolve()), "encoder_path": str((out / "encoder").resolve()),
@@ -246,6 +251,24 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                "replicas_in_sync": in_sync, "feature_spread": spread, "warnings": warnings}
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+#: options that shape what a run trains on or starts from: a resumed run must keep them
+RESUME_FIXED = ("method", "encoder", "seed", "holdout", "options", "lr", "batch_size", "frame_stack", "streams",
+                "no_attention", "precision")
+
+
+def _check_resume(ck: dict, cfg: PretrainConfig, out: Path, fingerprint: str) -> None:
+    """Refuse a --resume whose options would not continue the same run (same batches, the same
+    held-out episodes and the same initialisation the feature-spread check compares against)."""
+    old, new = ck["config"], cfg.to_dict()
+    for k in RESUME_FIXED:
+        if k in old and old[k] != new[k]:
+            raise MmdsError(f"--resume: {out} was trained with --{k.replace('_', '-')} {old[k]!r}, not {new[k]!r}: "
+                            "resume with the same options, or start a new --out")
+    if ck.get("dataset_fingerprint", fingerprint) != fingerprint:
+        raise MmdsError(f"--resume: {out} was trained on a different version of {cfg.data} (its fingerprint "
+                        "changed): start a new --out")
 
 
 def _recorded_occluded(data: str) -> bool:
