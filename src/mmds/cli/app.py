@@ -108,12 +108,8 @@ def demo(
     out.print(f"contact sheet: {summary['contact_sheet']}")
     out.print(f"video:         {summary['video']}")
     if "encoder" in summary:
-        fs = summary["feature_spread"]
-        flag = ", COLLAPSED" if fs["collapsed"] else ""
-        out.print(f"encoder:       {summary['encoder']} (feature spread {fs['relative']:.3g}x the fresh encoder's, "
-                  f"direction {fs['relative_direction']:.3g}x, on {fs['on']}{flag})")
-        for w in summary["pretrain_warnings"]:
-            console.print(f"[bold yellow]warning:[/] {w}")
+        out.print(f"encoder:       {summary['encoder']} ({_spread_text(summary['feature_spread'])})")
+        _warn(summary["pretrain_warnings"])
         out.print(f"report:        {summary['report']}")
         out.print(f"curves:        {summary['report_figure']}")
     out.print(f"next:          mmds info {summary['dataset']}")
@@ -347,13 +343,22 @@ def pretrain(
               f"{summary['seconds']:.1f} s" + (f" ({shown})" if shown else "")
               + f", data wait {100 * summary['data_wait_fraction']:.1f}%"
               + (f", {summary['world_size']} processes" if summary["world_size"] > 1 else ""))
-    fs = summary["feature_spread"]
-    colour = "red" if fs["collapsed"] else "green"
-    out.print(f"feature spread: [bold {colour}]{fs['relative']:.3g}x[/] the fresh encoder's (direction "
-              f"{fs['relative_direction']:.3g}x) on {fs['frames']} frames of {fs['on']} (collapse below 0.1x)")
-    for w in summary["warnings"]:
-        console.print(f"[bold yellow]warning:[/] {w}")
+    out.print(_spread_text(summary["feature_spread"]))
+    _warn(summary["warnings"])
     out.print(f"encoder: {summary['encoder_path']}")
+
+
+def _spread_text(fs: dict) -> str:
+    """The pretraining summary's feature-spread figures in one line (red when collapsed)."""
+    colour = "red" if fs["collapsed"] or fs["offset_dominated"] else "green"
+    return (f"feature spread [bold {colour}]{fs['relative']:.3g}x[/] the fresh encoder's, direction "
+            f"{fs['relative_direction']:.3g}x, on {fs['frames']} frames of {fs['on']} (collapse below 0.1x)"
+            + (", COLLAPSED" if fs["collapsed"] else ""))
+
+
+def _warn(warnings: list[str]) -> None:
+    for w in warnings:
+        console.print(f"[bold yellow]warning:[/] {w}")
 
 
 @app.command()
