@@ -1,6 +1,7 @@
 """Can mmds show the seed methods' own claims? One script, budgets as arguments (issue 12).
 
-Three claims, each a set of `mmds eval` runs over ``--seeds`` seeds with a `state` reference, then
+Three claims, each a set of `mmds eval` runs over ``--seeds`` seeds with a `state` reference (the
+ceiling) and a `blind` one (constant features: what the task gives without seeing), then
 `mmds report` (IQM with 95% stratified-bootstrap intervals, learning curves) into ``OUT/<claim>``:
 
 * ``a2c``: A2C's attention-augmented contrastive encoder beats the attention-removed one, the
@@ -56,7 +57,24 @@ def _args():
                     help="pretraining precision: native (bf16 where the hardware has it, as SAC's auto), bf16, fp32")
     ap.add_argument("--parallel", type=int, default=1, help="seeds run in this many processes")
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--record", default="", help="also copy the run records (configs, metrics, summaries, "
+                    "curves, reports; no weights or data) here, e.g. docs/experiments/claims")
     return ap.parse_args()
+
+
+RECORDS = ("config.json", "summary.json", "curves.png", "loss.png", "metrics.jsonl", "metrics.csv", "train.jsonl",
+           "report.md", "report.csv", "report.json", "encoder.json")
+
+
+def record(src: Path, dst: Path) -> None:
+    """Copy the small, readable files of every run under ``src`` to ``dst`` (same layout)."""
+    import shutil
+
+    for f in src.rglob("*"):
+        rel = f.relative_to(src)
+        if f.is_file() and f.name in RECORDS and not {"data", "replay", "policy", "tensorboard"} & set(rel.parts):
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, dst / rel)
 
 
 def _eval(args, out: Path, name: str, **kw) -> Path:
@@ -86,7 +104,7 @@ def claim_a2c(args, out: Path) -> list[Path]:
     if not (data / "meta" / "info.json").is_file():
         collect(CollectConfig(out=str(data), env=args.task, episodes=args.dataset_episodes,
                               max_steps=args.dataset_steps, size=args.size, modalities=("rgb", "depth", "state")))
-    runs = [_eval(args, out, "state", encoder="state")]
+    runs = [_eval(args, out, "state", encoder="state"), _eval(args, out, "blind", encoder="blind")]
     for name, method, no_att in (("a2c", "a2c", False), ("a2c-noattn", "a2c", True), ("ae", "ae", False),
                                  ("random", "random", False)):
         pre = out / "pretrain" / name
@@ -105,6 +123,7 @@ def claim_a2c(args, out: Path) -> list[Path]:
 def claim_ddm(args, out: Path) -> list[Path]:
     kw = dict(modalities=("rgb", "depth"), condition="occlusion", eval_conditions=("occlusion", "normal"))
     return [_eval(args, out, "state", encoder="state", condition="occlusion", eval_conditions=("occlusion",)),
+            _eval(args, out, "blind", encoder="blind", condition="occlusion", eval_conditions=("occlusion",)),
             _eval(args, out, "ddm", encoder="scratch", aux="ddm", **kw),
             _eval(args, out, "deepmdp", encoder="scratch", aux="deepmdp", **kw),
             _eval(args, out, "drq", encoder="scratch", **kw)]
@@ -113,6 +132,7 @@ def claim_ddm(args, out: Path) -> list[Path]:
 def claim_dmr(args, out: Path) -> list[Path]:
     conds = ("normal", "midnight")
     return [_eval(args, out, "state", encoder="state", eval_conditions=conds),
+            _eval(args, out, "blind", encoder="blind", eval_conditions=conds),
             _eval(args, out, "dmr-rgb-events", encoder="scratch", aux="dmr", modalities=("rgb", "events"),
                   eval_conditions=conds),
             _eval(args, out, "deepmdp-rgb", encoder="scratch", aux="deepmdp", modalities=("rgb",),
@@ -134,6 +154,9 @@ def main() -> None:
         results[claim] = {"args": vars(args), "rows": rep["rows"], "seconds": round(time.perf_counter() - t, 1)}
         (out / "claims.json").write_text(json.dumps(results, indent=2))
         print((out / claim / "report" / "report.md").read_text(), flush=True)
+        if args.record:
+            record(out / claim, Path(args.record) / claim)
+            (Path(args.record) / "claims.json").write_text(json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":
