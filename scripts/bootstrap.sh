@@ -34,6 +34,19 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
   fi
 fi
 
+# torchcodec (LeRobotDataset's default video backend, lerobot-info) loads FFmpeg's shared libraries;
+# on Debian 12 FFmpeg 5.1's make torchcodec 0.11 load. mmds itself decodes with PyAV and needs none.
+FFMPEG_LIBS="libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 libavfilter8"
+if ! ldconfig -p 2>/dev/null | grep -q 'libavdevice.so.59'; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && grep -q 'VERSION_ID="12"' /etc/os-release 2>/dev/null; then
+    echo "bootstrap: installing FFmpeg 5.1 libraries for torchcodec" >&2
+    { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $FFMPEG_LIBS >/dev/null; } ||
+      echo "bootstrap: could not install $FFMPEG_LIBS: read datasets with LeRobotDataset(..., video_backend=\"pyav\") (see docs/datasets.md)" >&2
+  else
+    echo "bootstrap: FFmpeg's libavdevice.so.59 not found: torchcodec will not load; install FFmpeg 5.1's libraries, or read datasets with video_backend=\"pyav\" (see docs/datasets.md)" >&2
+  fi
+fi
+
 if ! is312 "$VENV/bin/python"; then
   PY=$(find_python) || { echo "bootstrap: Python 3.12 not found: install it (e.g. 'pyenv install 3.12') or set MMDS_PYTHON" >&2; exit 1; }
   echo "bootstrap: creating $VENV with $PY" >&2

@@ -120,7 +120,7 @@ def test_tampered_object_is_refused(data, s3, tmp_path):
     body[len(body) // 2] ^= 0xFF
     s3.put_object(Bucket="mmds", Key=key, Body=bytes(body))
     r = mmds_cli("pull", "s3://mmds/tamper", str(tmp_path / "bad"))
-    assert r.returncode == 2 and f"{rel} does not match the manifest" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 1 and f"{rel} does not match the manifest" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "bad").exists() and not (tmp_path / "bad.partial" / rel).exists()
 
 
@@ -129,7 +129,7 @@ def test_errors_are_one_line_without_secrets(data, s3, tmp_path, monkeypatch):
     _dataset(bad)
     next((bad / "videos").rglob("*.mp4")).unlink()
     r = mmds_cli("publish", str(bad), "s3://no-such-bucket/broken")  # validation comes first
-    assert r.returncode == 2 and "does not validate" in r.stderr and "mmds validate" in r.stderr
+    assert r.returncode == 1 and "does not validate" in r.stderr and "mmds validate" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     cases = [("nosuch://x/y", "unsupported URL scheme 'nosuch'"), ("s3://no-such-bucket/x", "bucket does not exist"),
              ("hf://models/x", "expected hf://datasets/<owner>/<name>")]

@@ -8,9 +8,17 @@ The public entry points are re-exported here::
 
 from __future__ import annotations
 
+import os as _os
+import sys as _sys
 from importlib import metadata as _metadata
 
-from mmds.errors import MmdsError
+# Every entry point renders headless on a machine without a display: MuJoCo's GL backend is read
+# when dm_control / mujoco are first imported, which may happen in any submodule, so pick it here.
+if "MUJOCO_GL" not in _os.environ and _sys.platform.startswith("linux") and not (
+        _os.environ.get("DISPLAY") or _os.environ.get("WAYLAND_DISPLAY")):
+    _os.environ["MUJOCO_GL"] = "egl"
+
+from mmds.errors import MmdsError  # noqa: E402
 
 try:
     __version__ = _metadata.version("mmds-toolkit")

@@ -8,7 +8,10 @@ quality (random / medium / expert, as in V-D4RL) come from one expert checkpoint
 Checkpoint interface (the evaluation issue's SAC agents export to it): a folder holding
 ``policy.json`` with ``{"format": "mmds-policy/1", "class": "package.module:ClassName", ...}``
 and whatever weights that class needs. The class provides
-``load(path: Path, config: dict, action_space) -> Policy``. ``mmds.policies:LinearPolicy``
+``load(path: Path, config: dict, action_space) -> Policy``. A policy folder may come from anyone,
+so ``class`` is only ever a class of mmds itself (``mmds.…:Name``) or one that an installed
+package registers in the ``mmds.policies`` entry-point group (by its name or its ``module:Class``
+value); any other module is refused before it is imported. ``mmds.policies:LinearPolicy``
 (``a = tanh(W s + b)`` on the proprioceptive state, weights in ``policy.safetensors``) is the
 built-in example.
 """
@@ -17,6 +20,8 @@ from __future__ import annotations
 
 import importlib
 import json
+import re
+from importlib import metadata
 from pathlib import Path
 from typing import Protocol
 
@@ -135,12 +140,31 @@ def load_checkpoint(path: str | Path, action_space) -> Policy:
         raise MmdsError(f"--policy {path}: policy.json is not valid JSON ({exc.msg})") from None
     if config.get("format") != POLICY_FORMAT or ":" not in str(config.get("class", "")):
         raise MmdsError(f"--policy {path}: policy.json must have format {POLICY_FORMAT!r} and class 'module:Class'")
-    module_name, class_name = config["class"].split(":", 1)
+    return policy_class(str(config["class"]), path).load(path, config, action_space)
+
+
+_CLASS = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*")
+
+
+def policy_class(spec: str, path: Path) -> type:
+    """The class a policy.json names: ``mmds.<module>:<Class>`` or an entry point of the
+    ``mmds.policies`` group (its name or value); nothing else is imported."""
+    eps = {ep.name: ep for ep in metadata.entry_points(group="mmds.policies")}
+    eps.update({ep.value.strip(): ep for ep in list(eps.values())})
     try:
-        cls = getattr(importlib.import_module(module_name), class_name)
+        if spec in eps:
+            cls = eps[spec].load()
+        elif _CLASS.fullmatch(spec) and spec.split(":", 1)[0].split(".")[0] == "mmds":
+            module_name, class_name = spec.split(":", 1)
+            cls = getattr(importlib.import_module(module_name), class_name)
+        else:
+            raise MmdsError(f"--policy {path}: policy.json names class {spec[:80]!r}, which is neither an mmds class "
+                            "nor registered in the 'mmds.policies' entry-point group: refusing to import it")
     except (ImportError, AttributeError):
-        raise MmdsError(f"--policy {path}: cannot import {config['class']!r}") from None
-    return cls.load(path, config, action_space)
+        raise MmdsError(f"--policy {path}: cannot import {spec[:80]!r}") from None
+    if not isinstance(cls, type) or not callable(getattr(cls, "load", None)):
+        raise MmdsError(f"--policy {path}: {spec[:80]!r} is not a policy class (it has no load())")
+    return cls
 
 
 def make_policy(spec: str, action_space, noise: float = 0.0) -> Policy:

@@ -5,14 +5,14 @@ User mistakes (:class:`mmds.MmdsError`) print one ``error:`` line and exit with 
 
 from __future__ import annotations
 
-import sys
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from mmds import __version__
+from mmds.cli.common import ConfigOpt, JsonOpt, console, csv, emit, frames, image_size, out, storage_options, warn
+from mmds.cli.common import main as _main
 from mmds.cli.progress import LazyBar
 from mmds.errors import MmdsError
 
@@ -22,12 +22,6 @@ app = typer.Typer(
     add_completion=False,
     help="Multi-modal datasets and representation pretraining for visual RL.",
 )
-console = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)
-
-
-def _csv(value: str) -> tuple[str, ...]:
-    return tuple(v.strip() for v in value.split(",") if v.strip())
 
 
 def _version(value: bool) -> None:
@@ -70,21 +64,22 @@ def demo(
     eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Episodes per evaluation.")] = 2,
     record_only: Annotated[bool, typer.Option("--record-only", help="Only collect and view (no training).")]
     = False,
+    config: ConfigOpt = "",
 ) -> None:
     """The pipeline on small budgets: collect, view, pretrain a2c, eval it frozen vs scratch, report."""
     from mmds.datasets.collect import CollectConfig
     from mmds.demo import PipelineBudget, run_demo
 
-    if min(pretrain_steps, seeds, eval_episodes, _frames(eval_frames)) < 1:
+    if min(pretrain_steps, seeds, eval_episodes, frames(eval_frames)) < 1:
         raise MmdsError("--pretrain-steps, --eval-frames, --eval-episodes and --seeds must be at least 1")
-    budget = PipelineBudget(train=not record_only, pretrain_steps=pretrain_steps, eval_frames=_frames(eval_frames),
+    budget = PipelineBudget(train=not record_only, pretrain_steps=pretrain_steps, eval_frames=frames(eval_frames),
                             seeds=seeds, eval_episodes=eval_episodes, encoder=encoder)
 
     cfg = CollectConfig(
         out=out_dir,
         env=env,
-        modalities=_csv(modalities),
-        cameras=_csv(cameras),
+        modalities=csv(modalities),
+        cameras=csv(cameras),
         size=size,
         episodes=episodes,
         max_steps=max_steps,
@@ -108,8 +103,8 @@ def demo(
     out.print(f"contact sheet: {summary['contact_sheet']}")
     out.print(f"video:         {summary['video']}")
     if "encoder" in summary:
-        out.print(f"encoder:       {summary['encoder']} ({_spread_text(summary['feature_spread'])})")
-        _warn(summary["pretrain_warnings"])
+        out.print(f"encoder:       {summary['encoder']} ({spread_text(summary['feature_spread'])})")
+        warn(summary["pretrain_warnings"])
         out.print(f"report:        {summary['report']}")
         out.print(f"curves:        {summary['report_figure']}")
     out.print(f"next:          mmds info {summary['dataset']}")
@@ -117,7 +112,6 @@ def demo(
 
 @app.command()
 def collect(
-    ctx: typer.Context,
     env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task> (see `mmds envs`).")] = "dmc:cartpole-swingup",
     modalities: Annotated[str, typer.Option(help="Comma-separated: rgb,depth,segmentation,events,state.")]
     = "rgb,depth,state",
@@ -145,28 +139,23 @@ def collect(
     rgb_storage: Annotated[str, typer.Option("--rgb-storage", help="video, or image (lossless PNG).")] = "video",
     writer: Annotated[str, typer.Option(help="LeRobot writer: fast (same files, ~2x less CPU) or lerobot "
                                         "(LeRobotDataset.add_frame/save_episode).")] = "fast",
-    config: Annotated[str, typer.Option("--config", help="YAML or TOML file with any of these options; "
-                                        "options given on the command line win.")] = "",
+    config: ConfigOpt = "",
+    as_json: JsonOpt = False,
 ) -> None:
     """Record multi-modal episodes to a LeRobot v3 dataset and/or ROS 2 MCAP files (crash-safe, parallel)."""
-    from mmds.datasets.collect import CollectConfig, load_config_file
+    from mmds.datasets.collect import CollectConfig
     from mmds.datasets.collect import collect as run_collect
 
-    values = {"env": env, "modalities": _csv(modalities), "cameras": _csv(cameras) or None, "size": size,
+    values = {"env": env, "modalities": csv(modalities), "cameras": csv(cameras) or None, "size": size,
               "episodes": episodes, "max_steps": max_steps, "policy": policy, "noise": noise,
-              "condition": condition, "seed": seed, "format": _csv(format), "workers": workers, "out": out_dir,
+              "condition": condition, "seed": seed, "format": csv(format), "workers": workers, "out": out_dir,
               "resume": resume, "profile": profile, "events": events, "event_tensor": event_tensor,
               "codec": codec, "rgb_storage": rgb_storage, "writer": writer}
-    if config:
-        param_of = {"out": "out_dir"}
-        for key, value in load_config_file(config).items():
-            source = ctx.get_parameter_source(param_of.get(key, key))
-            if source is None or source.name == "DEFAULT":
-                values[key] = tuple(_csv(value)) if key in ("modalities", "cameras", "format") and \
-                    isinstance(value, str) else (tuple(value) if isinstance(value, list) else value)
     cfg = CollectConfig(**values)
     with LazyBar(cfg.episodes * cfg.max_steps, "frames", "collecting", console, rate=True) as advance:
         summary = run_collect(cfg, progress=advance)
+    if as_json:
+        return emit(summary)
     out.print(f"[bold green]collected[/] {summary['new_episodes']} new episodes ({summary['episodes']} in all), "
               f"{summary['frames']} frames, {summary['bytes'] / 2**20:.1f} MiB, {summary['seconds']:.1f} s "
               f"-> {', '.join(summary['formats'])}")
@@ -177,16 +166,15 @@ def collect(
 def info(
     root: Annotated[str, typer.Argument(help="Dataset folder.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the full description as JSON.")] = False,
+    config: ConfigOpt = "",
 ) -> None:
     """Streams, episodes, frames, size on disk, condition and spec of a dataset."""
-    import json
 
     from mmds.datasets.info import dataset_info
 
     d = dataset_info(root)
     if as_json:
-        out.print_json(json.dumps(d, default=str))
-        return
+        return emit(d)
     out.print(f"[bold]{d['root']}[/]  {d['env']} · condition {d['condition']} · profile {d['profile']} · "
               f"{d['fps']:g} fps (LeRobot {d['lerobot_fps']}) · {', '.join(d['formats'])}")
     out.print(f"{d['episodes']} episodes, {d['frames']} frames, {d['events']} events, "
@@ -204,6 +192,10 @@ def info(
         intr = f", fx={K[0][0]:.2f}, fy={K[1][1]:.2f}, cx={K[0][2]:.1f}, cy={K[1][2]:.1f}" if K else \
             " (no camera info)"
         out.print(f"camera {cam['name']}: {cam['width']}x{cam['height']}{fov}{intr}")
+    if d["lerobot_video_backend"] != "torchcodec":
+        out.print("[yellow]FFmpeg's shared libraries are missing, so torchcodec (LeRobotDataset's default video "
+                  "backend) cannot load here: read with LeRobotDataset(repo_id, root=DIR, video_backend=\"pyav\") "
+                  "(mmds itself needs neither; scripts/bootstrap.sh installs them on Debian 12)[/]")
     if d["unmerged_episodes"]:
         out.print(f"[yellow]{len(d['unmerged_episodes'])} finished episodes are not merged yet: "
                   "run `mmds collect --resume`[/]")
@@ -214,6 +206,8 @@ def validate(
     root: Annotated[str, typer.Argument(help="Dataset folder.")],
     repair: Annotated[bool, typer.Option("--repair", help="Finish or discard interrupted work and truncate to "
                                          "the longest valid prefix of episodes.")] = False,
+    config: ConfigOpt = "",
+    as_json: JsonOpt = False,
 ) -> None:
     """Check a dataset against its meta/mmds.json (exit 1 when anything is wrong)."""
     from mmds.datasets import validate as V
@@ -225,6 +219,11 @@ def validate(
         report = result["report"]
     else:
         report = V.validate(root).to_dict()
+    if as_json:
+        emit(result if repair else report)
+        if not report["ok"]:
+            raise typer.Exit(1)
+        return
     for w in report["warnings"]:
         out.print(f"[yellow]warning:[/] {w}")
     for e in report["errors"]:
@@ -244,6 +243,7 @@ def view(
     root: Annotated[str, typer.Argument(help="Dataset folder.")],
     episode: Annotated[int, typer.Option(help="Episode index.")] = 0,
     out_dir: Annotated[str, typer.Option("--out", help="Where to write the PNG and MP4 (default DIR/views).")] = "",
+    config: ConfigOpt = "",
 ) -> None:
     """A contact sheet (PNG) and a video (MP4) of every modality of one episode."""
     from mmds.datasets.view import view as run_view
@@ -273,133 +273,17 @@ def envs() -> None:
     out.print("profiles:      " + ", ".join(PROFILES))
 
 
-def _options(pairs: list[str]) -> dict:
-    """``key=value`` method options; values parsed as JSON where they can be (numbers, booleans, lists)."""
-    import json
-
-    out = {}
-    for pair in pairs:
-        if "=" not in pair:
-            raise MmdsError(f"--option {pair!r}: expected key=value (e.g. --option queue_size=4096)")
-        key, value = pair.split("=", 1)
-        try:
-            out[key.strip().replace("-", "_")] = json.loads(value)
-        except ValueError:
-            out[key.strip().replace("-", "_")] = value
-    return out
-
-
 @app.command()
-def pretrain(
-    method: Annotated[str, typer.Argument(help="Method: a2c, dmr, ddm; baselines curl, ae, deepmdp, random "
-                                          "(untrained).")],
-    data: Annotated[str, typer.Option(help="A LeRobot v3 dataset folder (from `mmds collect`).")] = "",
-    encoder: Annotated[str, typer.Option(help="Encoder architecture: auto (the method's paper encoder: a2c sagan, "
-                                         "ddm its dissected ddm trunks, others conv4), sagan (A2C Table 2, "
-                                         "512-d), conv4 (DrQ, 50-d per stream); ddm: its trunk (ddm, conv4, "
-                                         "sagan).")] = "auto",
-    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 1000,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="Batch size (0: the method's default, a2c 256).")]
-    = 0,
-    lr: Annotated[float, typer.Option(help="Learning rate (0: the method's default, a2c 0.01 with sagan).")] = 0.0,
-    frame_stack: Annotated[int, typer.Option("--frame-stack", help="Frames stacked per observation.")] = 3,
-    streams: Annotated[str, typer.Option(help="Comma-separated image features (default: all of the dataset's).")]
-    = "",
-    out_dir: Annotated[str, typer.Option("--out", help="Output folder (new, or with --resume).")] = "runs/pretrain",
-    resume: Annotated[bool, typer.Option("--resume", help="Continue from DIR/checkpoint.pt, exactly.")] = False,
-    seed: Annotated[int, typer.Option(help="Seed of initialisation, sampling and augmentation.")] = 0,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
-    no_attention: Annotated[bool, typer.Option("--no-attention", help="A2C without its attention layers "
-                                               "(the paper's ablation).")] = False,
-    checkpoint_every: Annotated[int, typer.Option("--checkpoint-every", help="Steps between checkpoints.")] = 100,
-    precision: Annotated[str, typer.Option(help="auto (bf16 autocast on CUDA, fp32 on CPU), bf16 or fp32.")]
-    = "auto",
-    compile_: Annotated[bool, typer.Option("--compile", help="torch.compile the method's loss.")] = False,
-    compile_backend: Annotated[str, typer.Option("--compile-backend", help="torch.compile backend (inductor; "
-                                                 "aot_eager needs no C compiler).")] = "inductor",
-    tensorboard: Annotated[bool, typer.Option(help="Also log metrics to DIR/tensorboard.")] = True,
-    holdout: Annotated[float, typer.Option(help="Fraction of episodes held out of training for the feature-spread "
-                                           "check (0: train on all).")] = 0.1,
-    option: Annotated[list[str], typer.Option("--option", help="Method option key=value (repeatable), e.g. "
-                                              "queue_size=4096, momentum=0.999, temperature=0.07.")] = [],  # noqa: B006
+def cache(
+    root: Annotated[str, typer.Argument(help="Dataset folder.")],
+    config: ConfigOpt = "",
 ) -> None:
-    """Pretrain a visual encoder offline on a recorded dataset; exports DIR/encoder."""
-    from mmds.pretrain import PretrainConfig
-    from mmds.pretrain import pretrain as run_pretrain
-
-    cfg = PretrainConfig(method=method, data=data, encoder=encoder, steps=steps, batch_size=batch_size or None,
-                         lr=lr or None, frame_stack=frame_stack, streams=_csv(streams) or None, out=out_dir,
-                         resume=resume, seed=seed, device=device, no_attention=no_attention,
-                         checkpoint_every=checkpoint_every, precision=precision, compile=compile_,
-                         compile_backend=compile_backend, tensorboard=tensorboard, holdout=holdout,
-                         options=_options(option))
-    with LazyBar(steps, "steps", f"pretraining {method}", console, rate=True) as advance:
-        summary = run_pretrain(cfg, progress=advance)
-    if "rank" in summary:  # a non-zero torchrun rank: rank 0 reports
-        return
-    final = summary.get("final") or {}
-    shown = ", ".join(f"{k} {v:.4g}" for k, v in final.items() if k not in ("step", "time"))
-    out.print(f"[bold green]pretrained[/] {method}/{summary['encoder']}: {summary['steps']} steps in "
-              f"{summary['seconds']:.1f} s" + (f" ({shown})" if shown else "")
-              + f", data wait {100 * summary['data_wait_fraction']:.1f}%"
-              + (f", {summary['world_size']} processes" if summary["world_size"] > 1 else ""))
-    out.print(_spread_text(summary["feature_spread"]))
-    _warn(summary["warnings"])
-    out.print(f"encoder: {summary['encoder_path']}")
-
-
-def _spread_text(fs: dict) -> str:
-    """The pretraining summary's feature-spread figures in one line (red when collapsed)."""
-    colour = "red" if fs["collapsed"] or fs["offset_dominated"] else "green"
-    return (f"feature spread [bold {colour}]{fs['relative']:.3g}x[/] the fresh encoder's, direction "
-            f"{fs['relative_direction']:.3g}x, on {fs['frames']} frames of {fs['on']} (collapse below 0.1x)"
-            + (", COLLAPSED" if fs["collapsed"] else ""))
-
-
-def _warn(warnings: list[str]) -> None:
-    for w in warnings:
-        console.print(f"[bold yellow]warning:[/] {w}")
-
-
-@app.command()
-def probe(
-    encoder: Annotated[str, typer.Argument(help="An exported encoder folder (e.g. runs/a2c/encoder).")],
-    data: Annotated[str, typer.Option(help="Dataset to probe on (its last episodes are held out).")] = "",
-    holdout: Annotated[float, typer.Option(help="Fraction of episodes held out.")] = 0.3,
-    device: Annotated[str, typer.Option(help="cpu or cuda[:N].")] = "cpu",
-    out_file: Annotated[str, typer.Option("--out", help="Also write the report as JSON here.")] = "",
-) -> None:
-    """Linear probe from frozen features to the physics state: R^2 per state dimension on held-out episodes."""
-    from mmds.pretrain.probe import probe as run_probe
-
-    if not data:
-        raise MmdsError("--data is required: the dataset to probe on")
-    r = run_probe(encoder, data, holdout=holdout, device=device, out=out_file or None)
-    table = Table(title=f"linear probe of {r['method']} ({r['train_episodes']} train / {r['test_episodes']} "
-                  "held-out episodes)")
-    table.add_column("physics dim")
-    table.add_column("R^2", justify="right")
-    for k, v in r["r2"].items():
-        table.add_row(k, f"{v:.3f}")
-    table.add_row("[bold]mean[/]", f"[bold]{r['r2_mean']:.3f}[/]")
-    out.print(table)
-
-
-@app.command()
-def cache(root: Annotated[str, typer.Argument(help="Dataset folder.")]) -> None:
     """Build (or check) the decoded training cache of a dataset (DIR/.mmds/cache)."""
     from mmds.datasets.cache import load_cache
 
     c = load_cache(root)
     size = sum(f.stat().st_size for f in c.path.iterdir())
     out.print(f"cache {c.path}: {c.n_frames} frames, {len(c.image_keys)} image streams, {size / 2**20:.1f} MiB")
-
-
-def _storage_options(pairs: list[str]) -> dict:
-    opts = _options(pairs)
-    if "endpoint_url" in opts:  # s3fs takes it inside client_kwargs
-        opts.setdefault("client_kwargs", {})["endpoint_url"] = opts.pop("endpoint_url")
-    return opts
 
 
 @app.command()
@@ -412,13 +296,17 @@ def publish(
     storage_option: Annotated[list[str], typer.Option("--storage-option", help="Backend option key=value "
                                                       "(repeatable), e.g. endpoint_url=http://127.0.0.1:9000.")]
     = [],  # noqa: B006
+    config: ConfigOpt = "",
+    as_json: JsonOpt = False,
 ) -> None:
     """Validate a dataset and publish it: content-addressed objects, then a manifest (written last)."""
     from mmds.datasets.publish import publish as run_publish
 
     with LazyBar(None, "bytes", "publishing", console) as advance:
-        s = run_publish(root, url, check=not no_validate, storage_options=_storage_options(storage_option),
+        s = run_publish(root, url, check=not no_validate, storage_options=storage_options(storage_option),
                         progress=advance)
+    if as_json:
+        return emit(s)
     out.print(f"[bold green]published[/] {s['files']} files ({s['bytes'] / 2**20:.1f} MiB) to {s['url']}: uploaded "
               f"{s['uploaded_files']} ({s['uploaded_bytes'] / 2**20:.1f} MiB) in {s['seconds']:.1f} s")
     out.print(f"fingerprint: {s['fingerprint']}")
@@ -430,12 +318,16 @@ def pull(
     root: Annotated[str, typer.Argument(help="New (or empty) folder to download into.")],
     storage_option: Annotated[list[str], typer.Option("--storage-option", help="Backend option key=value.")]
     = [],  # noqa: B006
+    config: ConfigOpt = "",
+    as_json: JsonOpt = False,
 ) -> None:
     """Download a published dataset; every file's sha256 is checked before the folder appears."""
     from mmds.datasets.publish import pull as run_pull
 
     with LazyBar(None, "bytes", "pulling", console) as advance:
-        s = run_pull(url, root, storage_options=_storage_options(storage_option), progress=advance)
+        s = run_pull(url, root, storage_options=storage_options(storage_option), progress=advance)
+    if as_json:
+        return emit(s)
     out.print(f"[bold green]pulled[/] {s['files']} files ({s['bytes'] / 2**20:.1f} MiB), all verified, in "
               f"{s['seconds']:.1f} s")
     out.print(f"dataset: {s['out']}")
@@ -466,6 +358,8 @@ def import_(
     task: Annotated[str, typer.Option(help="LeRobot task string (default: the bag's name).")] = "",
     size: Annotated[str, typer.Option(help="Resize images to N x N or WxH pixels (camera intrinsics scaled; "
                                       "events keep the sensor's resolution). Default: as recorded.")] = "",
+    config: ConfigOpt = "",
+    as_json: JsonOpt = False,
 ) -> None:
     """Turn ROS bags into mmds datasets (LeRobot v3 + event sidecar), aligned to one frame rate."""
     from mmds.rosimport.inspect import inspect_bags, starter_map, write_map
@@ -489,9 +383,11 @@ def import_(
         raise MmdsError("give --out DIR (a new folder for the dataset), or --inspect to only list the topics")
     cfg = ImportConfig(bags=tuple(bags), out=out_dir, map=map_file or None, fps=fps or None, split=split or None,
                        gap_s=gap or None, time=time_base, skip_unknown=skip_unknown, depth_max=depth_max or None,
-                       codec=codec, task=task or None, size=_image_size(size) if size else None)
+                       codec=codec, task=task or None, size=image_size(size) if size else None)
     with LazyBar(None, "messages", "importing", console) as advance:
         s = import_bags(cfg, progress=advance)
+    if as_json:
+        return emit(s)
     if s["map_source"] == "by message type":
         chose = ", ".join(f"{t} -> {v['stream']}" for t, v in s["map"]["streams"].items())
         out.print(f"mapped by message type: {chose}")
@@ -516,120 +412,19 @@ def import_(
     out.print(f"dataset: {s['out']}  (look at it: mmds view {s['out']})")
 
 
-def _image_size(value: str) -> tuple[int, int]:
-    """``84`` -> (84, 84); ``128x96`` (width x height) -> (96, 128)."""
-    try:
-        parts = [int(v) for v in value.lower().split("x")]
-    except ValueError:
-        parts = []
-    if len(parts) not in (1, 2) or min(parts) < 1:
-        raise MmdsError(f"--size {value!r}: expected N or WxH in pixels, e.g. 84 or 128x96")
-    return (parts[0], parts[0]) if len(parts) == 1 else (parts[1], parts[0])
-
-
-def _frames(value: str) -> int:
-    """``100k`` / ``1.5M`` / ``20000`` -> frames."""
-    v = value.strip().lower().replace("_", "")
-    mult = {"k": 1_000, "m": 1_000_000}.get(v[-1:], 1)
-    try:
-        n = float(v[:-1] if mult > 1 else v) * mult
-    except ValueError:
-        raise MmdsError(f"--frames {value!r}: expected a number such as 100k, 500000 or 1M") from None
-    return int(n)
-
-
-@app.command(name="eval")
-def eval_(
-    encoder: Annotated[str, typer.Option(help="An exported encoder folder (e.g. runs/a2c/encoder), or scratch "
-                                         "(fresh conv4 trained by RL), random (frozen untrained conv4), state, "
-                                         "blind.")] = "scratch",
-    mode: Annotated[str, typer.Option(help="frozen (features cached in the replay buffer) or finetune (DrQ-style: "
-                                      "the critic trains the encoder).")] = "frozen",
-    algo: Annotated[str, typer.Option(help="sac or ppo.")] = "sac",
-    env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task>.")] = "dmc:cartpole-swingup",
-    modalities: Annotated[str, typer.Option(help="Image modalities for scratch / random (rgb,depth,events); an "
-                                            "exported encoder brings its own.")] = "rgb,depth",
-    cameras: Annotated[str, typer.Option(help="Cameras for scratch / random (default: the task's usual one).")]
-    = "",
-    size: Annotated[int, typer.Option(help="Image size for scratch / random.")] = 84,
-    condition: Annotated[str, typer.Option(help="Training condition (see `mmds envs`).")] = "normal",
-    eval_conditions: Annotated[str, typer.Option("--eval-conditions", help="Comma-separated evaluation "
-                                                 "conditions (held-out ones included).")] = "normal",
-    frames: Annotated[str, typer.Option(help="Environment frames per seed (action repeat included): 100k, 1M.")]
-    = "100k",
-    seeds: Annotated[int, typer.Option(help="Number of seeds.")] = 3,
-    seed: Annotated[int, typer.Option(help="First seed.")] = 0,
-    eval_every: Annotated[str, typer.Option("--eval-every", help="Frames between evaluations.")] = "10k",
-    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Deterministic episodes per evaluation "
-                                               "and condition.")] = 10,
-    action_repeat: Annotated[int, typer.Option("--action-repeat", help="0: the task's usual (cartpole 8).")] = 0,
-    parallel: Annotated[int, typer.Option(help="Seeds run in this many processes.")] = 1,
-    device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
-    checkpoint_every: Annotated[str, typer.Option("--checkpoint-every", help="Frames between checkpoints.")]
-    = "10k",
-    out_dir: Annotated[str, typer.Option("--out", help="Run folder (new, or with --resume).")] = "runs/eval",
-    resume: Annotated[bool, typer.Option("--resume", help="Continue every seed from its last checkpoint.")] = False,
-    aux: Annotated[str, typer.Option("--aux", help="Train a method's losses jointly with SAC: ddm, dmr, deepmdp, "
-                                     "curl, ae, a2c. With --encoder scratch the method's own encoder starts fresh "
-                                     "(the DDM / DMR papers' protocol); with an exported encoder (--mode "
-                                     "finetune) its pretraining run continues online.")] = "",
-    aux_weight: Annotated[float, typer.Option("--aux-weight", help="Scales the --aux method's learning rate (it "
-                                              "has its own Adam, which a loss weight would not change).")] = 1.0,
-    aux_option: Annotated[list[str], typer.Option("--aux-option", help="Option of the --aux method key=value "
-                                                  "(repeatable), e.g. mask_ratio=0.")] = [],  # noqa: B006
-    option: Annotated[list[str], typer.Option("--option", help="Agent option key=value (repeatable), e.g. "
-                                              "batch_size=256, lr=1e-3, num_envs=8.")] = [],  # noqa: B006
-) -> None:
-    """Train SAC or PPO on an encoder's features online; evaluate on several conditions over seeds."""
-    from mmds.finetune import EvalConfig, evaluate
-
-    cfg = EvalConfig(encoder=encoder, mode=mode, algo=algo, env=env, modalities=_csv(modalities),
-                     cameras=_csv(cameras), size=size, condition=condition, eval_conditions=_csv(eval_conditions),
-                     frames=_frames(frames), seeds=seeds, seed=seed, eval_every=_frames(eval_every),
-                     eval_episodes=eval_episodes, action_repeat=action_repeat or None, parallel=parallel,
-                     device=device, checkpoint_every=_frames(checkpoint_every), out=out_dir, resume=resume,
-                     aux=aux, aux_weight=aux_weight, aux_options=_options(aux_option), options=_options(option))
-    from mmds.finetune.runner import check
-
-    check(cfg)
-    with LazyBar(cfg.frames * seeds, "frames", f"{algo} on {encoder}", console, rate=True) as advance:
-        summary = evaluate(cfg, progress=advance)
-    for c, v in summary["final_return_mean"].items():
-        vals = summary["final_return"][c]
-        out.print(f"[bold green]final return[/] on {c}: {v:.1f} (seeds: {', '.join(f'{x:.1f}' for x in vals)})")
-    out.print(f"run:     {summary['run']}")
-    out.print(f"curves:  {summary['run']}/curves.png")
-    out.print(f"policy:  {summary['run']}/seed_{summary['seeds'][0]}/policy (mmds collect --policy)")
-
-
-@app.command()
-def report(
-    runs: Annotated[list[str], typer.Argument(help="Run folders of `mmds eval`.")],
-    out_dir: Annotated[str, typer.Option("--out", help="Report folder.")] = "runs/report",
-    reps: Annotated[int, typer.Option(help="Bootstrap resamples.")] = 2000,
-) -> None:
-    """Compare eval runs: final return mean ± std, IQM with 95% stratified-bootstrap CIs, all learning curves."""
-    from mmds.finetune.report import report as run_report
-
-    r = run_report(runs, out_dir, reps=reps)
-    table = Table(title="final return (last evaluation)")
-    for col in ("run", "condition", "seeds", "mean ± std", "IQM [95% CI]"):
-        table.add_column(col, justify="left" if col in ("run", "condition") else "right")
-    for row in r["rows"]:
-        table.add_row(row["run"], row["condition"], str(row["seeds"]), f"{row['mean']:.1f} ± {row['std']:.1f}",
-                      f"{row['iqm']:.1f} [{row['iqm_ci_low']:.1f}, {row['iqm_ci_high']:.1f}]")
-    out.print(table)
-    out.print(f"report: {r['out']} (report.md, report.csv, report.json)")
-    out.print(f"figure: {r['figure']}")
+def spread_text(fs: dict) -> str:
+    """The pretraining summary's feature-spread figures in one line (red when collapsed)."""
+    colour = "red" if fs["collapsed"] or fs["offset_dominated"] else "green"
+    return (f"feature spread [bold {colour}]{fs['relative']:.3g}x[/] the fresh encoder's, direction "
+            f"{fs['relative_direction']:.3g}x, on {fs['frames']} frames of {fs['on']} (collapse below 0.1x)"
+            + (", COLLAPSED" if fs["collapsed"] else ""))
 
 
 def main() -> None:
-    """Console-script entry point: user errors become one line and exit status 2."""
-    try:
-        app()
-    except MmdsError as exc:
-        console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-        sys.exit(2)
+    """Console-script entry point (see :mod:`mmds.cli.common` for the exit statuses)."""
+    import mmds.cli.train  # noqa: F401 - registers pretrain, probe, eval and report
+
+    _main(app)
 
 
 if __name__ == "__main__":

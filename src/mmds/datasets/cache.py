@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import shutil
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,11 @@ def load_cache(root: str | Path, build: bool = True, progress=None) -> DecodedCa
     if not (path / "cache.json").is_file():
         if not build:
             raise MmdsError(f"no decoded cache for {root}: run `mmds cache {root}` first")
-        build_cache(root, progress=progress)
+        from mmds.datasets.writelock import shared_build
+
+        with shared_build(cache_dir(root) / "build.lock"):  # a second builder waits, then finds the cache
+            if not (path / "cache.json").is_file():
+                build_cache(root, progress=progress)
     return DecodedCache(path)
 
 
@@ -106,8 +111,7 @@ def build_cache(root: str | Path, progress=None) -> Path:
     info = json.loads((root / "meta" / "info.json").read_text())
     fp = fingerprint(root)
     final = cache_dir(root) / fp
-    tmp = cache_dir(root) / f"{fp}.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = cache_dir(root) / f"{fp}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"  # unique per process
     tmp.mkdir(parents=True)
     try:
         data = _read_table(pq, sorted(root.glob("data/*/*.parquet")))

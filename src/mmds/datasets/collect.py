@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import errno
 import gc
 import json
 import multiprocessing as mp
@@ -19,7 +18,6 @@ import queue
 import shutil
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +27,8 @@ from mmds.datasets import layout, lerobot_io
 from mmds.datasets.episode_writer import FastEpisodeDataset
 from mmds.datasets.features import RGB_STORAGE, lerobot_features, to_frame
 from mmds.datasets.sidecar import write_events
-from mmds.errors import MmdsError
+from mmds.datasets.writelock import dataset_writer
+from mmds.errors import MmdsError, MmdsRuntimeError, is_disk_full
 from mmds.versions import versions
 
 FORMATS = ("lerobot", "mcap")
@@ -92,31 +91,6 @@ class CollectConfig:
         d = dataclasses.asdict(self)
         d.pop("extra")
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-
-def load_config_file(path: str | Path) -> dict:
-    """Options from a YAML or TOML file (keys as on the command line, ``-`` or ``_``)."""
-    p = Path(path)
-    if not p.is_file():
-        raise MmdsError(f"--config {p}: no such file")
-    text = p.read_text()
-    try:
-        if p.suffix == ".toml":
-            data = tomllib.loads(text)
-        else:
-            import yaml
-
-            data = yaml.safe_load(text) or {}
-    except Exception as exc:  # yaml / toml parse errors
-        raise MmdsError(f"--config {p}: cannot parse ({str(exc).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise MmdsError(f"--config {p}: expected a mapping of option names to values")
-    data = {k.replace("-", "_"): v for k, v in data.items()}
-    known = {f.name for f in dataclasses.fields(CollectConfig)} - {"extra"}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise MmdsError(f"--config {p}: unknown option {unknown[0]!r}")
-    return data
 
 
 # ---- one episode ----------------------------------------------------------------------------
@@ -234,7 +208,7 @@ def _worker(cfg_dict: dict, root: str, tasks, results, slot: int = 0, n_workers:
             record = rec.record(index, progress=lambda n: results.put(("frames", n)))
             results.put(("episode", record))
     except Exception as exc:  # reported to the parent, which raises it
-        msg = _os_error_message(exc, root) if isinstance(exc, OSError) or _disk_full(exc) else \
+        msg = _os_error_message(exc, root) if isinstance(exc, OSError) or is_disk_full(exc) else \
             f"{type(exc).__name__}: {exc}"
         results.put(("error", msg))
     results.put(("exit", None))
@@ -251,20 +225,8 @@ def _pin_to_core(slot: int, n_workers: int) -> None:
             os.sched_setaffinity(0, {cpus[slot]})
 
 
-def _disk_full(exc: BaseException | None) -> bool:
-    """True when ``exc`` or anything in its cause chain is "no space left" (libraries wrap it)."""
-    seen = 0
-    while exc is not None and seen < 10:
-        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            return True
-        if "No space left on device" in str(exc) or "Disk quota exceeded" in str(exc):
-            return True
-        exc, seen = exc.__cause__ or exc.__context__, seen + 1
-    return False
-
-
 def _os_error_message(exc: BaseException, root) -> str:
-    if _disk_full(exc):
+    if is_disk_full(exc):
         return f"disk full while writing to {root}: free some space, then run again with --resume"
     return f"cannot write to {root}: {getattr(exc, 'strerror', None) or exc}"
 
@@ -302,7 +264,7 @@ def _run_parallel(cfg: CollectConfig, root: Path, todo: list[int], progress, on_
                 kind, payload = results.get(timeout=1.0)
             except queue.Empty:
                 if not any(p.is_alive() for p in procs):
-                    raise MmdsError("collection workers died unexpectedly: run again with --resume") from None
+                    raise MmdsRuntimeError("collection workers died unexpectedly: run again with --resume") from None
                 continue
             if kind == "frames" and progress:
                 progress(payload)
@@ -320,7 +282,8 @@ def _run_parallel(cfg: CollectConfig, root: Path, todo: list[int], progress, on_
             if p.is_alive():
                 p.kill()
     if error:
-        raise MmdsError(error if error.startswith(("disk full", "cannot write")) else f"collection failed: {error}")
+        raise MmdsRuntimeError(error if error.startswith(("disk full", "cannot write")) else
+                               f"collection failed: {error}")
 
 
 # ---- the command ------------------------------------------------------------------------------
@@ -374,6 +337,15 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
     from mmds.policies import make_policy
 
     make_policy(cfg.policy, probe.action_space, cfg.noise)
+    try:
+        with dataset_writer(root, "mmds collect"):
+            return _record(cfg, root, probe, t0, progress)
+    finally:
+        probe.close()
+
+
+def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
+    """The locked part of :func:`collect`: prepare the folder, record, commit, summarise."""
     todo = _prepare(cfg, root)
     meta = _dataset_meta(cfg, probe)
     single = cfg.workers == 1 or len(todo) == 1
@@ -399,11 +371,9 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
     except MmdsError:
         raise
     except Exception as exc:
-        if isinstance(exc, OSError) or _disk_full(exc):
-            raise MmdsError(_os_error_message(exc, root)) from None
+        if isinstance(exc, OSError) or is_disk_full(exc):
+            raise MmdsRuntimeError(_os_error_message(exc, root)) from None
         raise
-    finally:
-        probe.close()
     episodes = layout.committed_episodes(root)
     return {"out": str(root.resolve()), "episodes": len(episodes), "new_episodes": len(todo),
             "frames": sum(e["frames"] for e in episodes), "new_frames": frames,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 from pathlib import Path
 
 from mmds.datasets import layout, lerobot_io
@@ -35,5 +36,18 @@ def dataset_info(root: str | Path) -> dict:
                     for s in spec["streams"]],
         "cameras": spec["cameras"], "policy": meta.get("policy"), "seed": meta.get("config", {}).get("seed"),
         "unmerged_episodes": list(layout.finished_staged(root)),
+        "lerobot_video_backend": lerobot_video_backend(),
         "spec": spec,
     }
+
+
+def lerobot_video_backend() -> str:
+    """The ``video_backend`` plain ``LeRobotDataset`` can use here: ``torchcodec`` (its default)
+    when FFmpeg's shared libraries (4 to 8) load, else ``pyav``. Cheap: no torchcodec import."""
+    for major in (62, 61, 60, 59, 58):  # libavdevice of FFmpeg 8 .. 4, as torchcodec 0.11 tries them
+        try:
+            ctypes.CDLL(f"libavdevice.so.{major}")
+            return "torchcodec"
+        except OSError:
+            continue
+    return "pyav"

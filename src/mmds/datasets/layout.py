@@ -17,8 +17,10 @@ was fsynced. Committing merges finished episodes into the main dataset: :mod:`fa
 (same result as lerobot's ``aggregate_datasets``, tested, ~50x faster) writes a new dataset into
 ``.mmds/merge.tmp``; a journal (``.mmds/swap.json``) then swaps it in
 (old ``meta`` out first, new ``meta`` in last), and any later command rolls an interrupted swap
-forward. The committed episodes are exactly those listed in ``meta/mmds.json``; sidecar and MCAP
-files are hard-linked into place before the swap, so a crash leaves at most orphans that
+forward. The journal is followed only when it names this dataset's own ``.mmds/merge.tmp`` (a
+planted one that points anywhere else is refused before anything is moved or deleted). The
+committed episodes are exactly those listed in ``meta/mmds.json``; sidecar and MCAP files are
+hard-linked into place before the swap, so a crash leaves at most orphans that
 ``mmds validate --repair`` removes.
 """
 
@@ -30,6 +32,7 @@ import shutil
 from pathlib import Path
 
 from mmds.datasets import fast_merge, lerobot_io
+from mmds.errors import MmdsRuntimeError
 
 LEROBOT_DIRS = ("data", "videos", "images")
 
@@ -54,7 +57,22 @@ def mcap_path(root: Path, index: int) -> Path:
     return Path(root) / "mcap" / f"{episode_name(index)}.mcap"
 
 
+def fsync_dir(path: Path) -> None:
+    """fsync a folder so that a rename in it is durable (best effort: some file systems refuse)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def write_json_atomic(path: Path, data: dict) -> None:
+    """``path`` holds ``data`` whole or its old content: the file fsynced, renamed, its folder fsynced."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as fh:
@@ -62,6 +80,7 @@ def write_json_atomic(path: Path, data: dict) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
+    fsync_dir(path.parent)
 
 
 def read_mmds_json(root: Path) -> dict | None:
@@ -143,7 +162,7 @@ def commit(root: Path, meta: dict, has_lerobot: bool, upto: int | None = None) -
         fast_merge.merge_episodes(root if episodes else None, [staged[i] / "lerobot" for i in new], merge)
         write_json_atomic(merge / "meta" / "mmds.json", full_meta)
         lerobot_io.fsync_tree(merge)
-        write_json_atomic(state_dir(root) / "swap.json", {"new": str(merge)})
+        write_json_atomic(state_dir(root) / "swap.json", {"new": str(merge.resolve())})
         roll_forward(root)
     else:
         write_json_atomic(mmds_json_path(root), full_meta)
@@ -152,13 +171,44 @@ def commit(root: Path, meta: dict, has_lerobot: bool, upto: int | None = None) -
     return new
 
 
+def _journal_target(root: Path, journal: Path) -> Path:
+    """The merge folder ``journal`` may act on: only ever this dataset's own ``.mmds/merge.tmp``.
+
+    A journal naming that folder (absolute, or relative to the working folder as older versions
+    wrote it) is followed; one naming a ``.mmds/merge.tmp`` that no longer exists is that of a
+    dataset moved mid-commit (ours is used). Anything else (another folder, a symlink out of the
+    state folder, damaged JSON) raises before anything is moved or deleted."""
+    merge, old = state_dir(root) / "merge.tmp", state_dir(root) / "old"
+
+    def refuse(why: str) -> MmdsRuntimeError:
+        return MmdsRuntimeError(f"{journal} {why}: a commit journal only ever names this dataset's {merge}; "
+                                f"delete {journal} (it was planted or damaged) and run the command again")
+
+    try:
+        data = json.loads(journal.read_text())
+    except (OSError, ValueError, RecursionError):
+        raise refuse("is not readable JSON") from None
+    new = data.get("new") if isinstance(data, dict) else None
+    if not isinstance(new, str) or not new or "\0" in new:
+        raise refuse("names no merge folder")
+    shown = repr(new) if len(repr(new)) <= 120 else repr(new)[:119] + "…"
+    for p in (merge, old):
+        if p.is_symlink():
+            raise refuse(f"would act on {p}, a symlink (to {os.path.realpath(p)})")
+    if os.path.realpath(new) == os.path.realpath(merge):
+        return merge
+    if Path(new).parts[-2:] == (".mmds", "merge.tmp") and not os.path.lexists(new):
+        return merge  # the dataset was moved during a commit: its merge folder moved with it
+    raise refuse(f"names {shown}, not this dataset's merge folder")
+
+
 def roll_forward(root: Path) -> None:
     """Finish an interrupted swap of a merged dataset into ``root`` (idempotent)."""
     root = Path(root)
     journal = state_dir(root) / "swap.json"
     if not journal.is_file():
         return
-    new = Path(json.loads(journal.read_text())["new"])
+    new = _journal_target(root, journal)
     old = state_dir(root) / "old"
     old.mkdir(parents=True, exist_ok=True)
     if (new / "meta").exists():

@@ -14,75 +14,47 @@ URL cannot mix files: each uploads immutable objects and a self-consistent manif
 manifest wins. ``pull`` downloads into ``DIR.partial``, checks every sha256 and size, refuses
 (and deletes) a mismatching file, and renames to ``DIR`` only when all of them match.
 
+The store is shared, so ``pull`` trusts nothing in it: the manifest is checked whole before any
+download (:mod:`mmds.datasets.manifest`: names stay inside the dataset and out of ``.mmds/``, sha256
+and sizes well-formed), the download folder keeps only the listed regular files, and nothing is
+written or deleted outside ``DIR`` / ``DIR.partial``. Every file is fsynced before its rename.
+
 ``hf://datasets/<owner>/<name>`` goes through huggingface_hub's own ``upload_folder`` (one commit,
 the manifest included) and ``snapshot_download``, checked against the same manifest.
 
-Local working state (``DIR/.mmds``: decoded cache, staging, hash cache) is not published.
-Credentials come from each backend's usual environment / config files (AWS_* variables or
-profiles for S3, ``HF_TOKEN`` or ``hf auth login`` for the Hub) and are never printed.
+Local working state (``DIR/.mmds``: decoded cache, staging, hash cache) is not published, nor is
+anything a symlink leads to outside the dataset (refused). Credentials come from each backend's
+usual environment / config files (AWS_* variables or profiles for S3, ``HF_TOKEN`` or
+``hf auth login`` for the Hub) or ``--storage-option``, and are never printed.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import shutil
-import socket
+import re
 import time
 import uuid
 from pathlib import Path
+from urllib.parse import quote
 
-from mmds.errors import MmdsError
+from mmds.datasets import manifest as mf
+from mmds.datasets.manifest import FORMAT, LOCAL_STATE, MANIFEST, build_manifest, local_files, sha256_file
+from mmds.errors import MmdsError, MmdsRuntimeError, disk_full
 
-MANIFEST = "mmds-manifest.json"
-FORMAT = "mmds-publish/1"
+__all__ = ["FORMAT", "LOCAL_STATE", "MANIFEST", "build_manifest", "local_files", "publish", "pull", "read_manifest"]
+
 OBJECTS = "objects"
-LOCAL_STATE = ".mmds"
-_CHUNK = 1 << 20
-
-
-# ---- local side ---------------------------------------------------------------------------------
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(_CHUNK):
-            h.update(block)
-    return h.hexdigest()
-
-
-def local_files(root: Path) -> list[Path]:
-    return sorted(p for p in root.rglob("*") if p.is_file() and p.relative_to(root).parts[0] != LOCAL_STATE)
-
-
-def build_manifest(root: str | Path) -> dict:
-    """Sizes and sha256 of every published file; hashes cached in ``DIR/.mmds/hashes.json`` by
-    (size, mtime) so that publishing again re-reads only changed files."""
-    from mmds.versions import versions
-
-    root = Path(root)
-    cache_p = root / LOCAL_STATE / "hashes.json"
-    cache = json.loads(cache_p.read_text()) if cache_p.is_file() else {}
-    files, new_cache = {}, {}
-    for p in local_files(root):
-        rel = p.relative_to(root).as_posix()
-        st = p.stat()
-        key = [st.st_size, st.st_mtime_ns]
-        sha = cache[rel][2] if rel in cache and cache[rel][:2] == key else sha256_file(p)
-        new_cache[rel] = [*key, sha]
-        files[rel] = {"size": st.st_size, "sha256": sha}
-    if cache_p.parent.is_dir():
-        tmp = cache_p.with_suffix(".tmp")
-        tmp.write_text(json.dumps(new_cache))
-        tmp.replace(cache_p)
-    fp = hashlib.sha256("".join(f"{k}:{v['sha256']}\n" for k, v in files.items()).encode()).hexdigest()
-    return {"format": FORMAT, "files": files, "fingerprint": fp, "bytes": sum(v["size"] for v in files.values()),
-            "versions": {k: v for k, v in versions().items() if k in ("mmds-toolkit", "lerobot", "python")},
-            "published_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "publisher": f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"}
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 # ---- remote side --------------------------------------------------------------------------------
+_ENV_SECRETS = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "HF_TOKEN", "AWS_ACCESS_KEY_ID")
+_SECRET_NAME = re.compile(r"key|secret|token|pass|cred|auth|sig|session|account", re.I)
+_USERINFO = re.compile(r"://([^/?#@\s]+)@")
+_QUERY_VALUE = re.compile(r"[?&][^=&#\s]+=([^&#\s\"']+)")
+
+
 def _safe(url: str) -> str:
     """A URL without credentials (user:password@ or a query string) for messages."""
     if "://" in url:
@@ -90,6 +62,45 @@ def _safe(url: str) -> str:
         rest = rest.split("@", 1)[-1] if "@" in rest.split("/", 1)[0] else rest
         return f"{scheme}://{rest.split('?', 1)[0]}"
     return url
+
+
+def _secrets(url: str, storage_options: dict | None, extra: tuple[str, ...] = ()) -> list[str]:
+    """Every value a message must not show: credential variables, secret-looking storage options
+    (by name, nested dicts included), and user info / query values of any URL among them."""
+    found = {os.environ[v] for v in _ENV_SECRETS if os.environ.get(v)} | set(extra)
+
+    def visit(name: str, value: object) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                visit(str(k), v)
+        elif isinstance(value, list | tuple):
+            for v in value:
+                visit(name, v)
+        elif isinstance(value, str | int | float) and not isinstance(value, bool):
+            text = str(value)
+            if _SECRET_NAME.search(name):
+                found.add(text)
+            for info in _USERINFO.findall(text):
+                found.update((info, info.split(":", 1)[-1]))
+            if "://" in text:
+                found.update(_QUERY_VALUE.findall(text))
+
+    visit("", storage_options or {})
+    visit("url", url)
+    return sorted((s for s in found if len(s) >= 3), key=len, reverse=True)
+
+
+def _scrub(text: str, secrets: list[str]) -> str:
+    """``text`` without ``secrets`` (as given or URL-quoted), nor any URL's user info or query string."""
+    for s in secrets:
+        text = text.replace(s, "***").replace(quote(s, safe=""), "***")
+    text = re.sub(r"://[^/\s@\"'`]+@", "://***@", text)
+    return re.sub(r"(://[^\s\"'`?]*)\?[^\s\"'`]*", r"\1?***", text)
+
+
+def _first_line(exc: BaseException, secrets: list[str]) -> str:
+    text = _scrub(str(exc), secrets)
+    return text.splitlines()[0][:300] if text.strip() else ""
 
 
 def open_store(url: str, storage_options: dict | None = None):
@@ -106,7 +117,10 @@ def open_store(url: str, storage_options: dict | None = None):
             scheme = url.split("://", 1)[0]
             raise MmdsError(f"unsupported URL scheme {scheme!r} in {_safe(url)}: use a folder, s3://, gs://, "
                             "hf://datasets/... or another fsspec protocol") from None
-        raise MmdsError(f"{_safe(url)}: {exc}") from None
+        raise MmdsError(f"{_safe(url)}: {_first_line(exc, _secrets(url, storage_options))}") from None
+    except TypeError as exc:  # an option the backend does not take
+        raise MmdsError(f"{_safe(url)}: unsupported --storage-option "
+                        f"({_first_line(exc, _secrets(url, storage_options))})") from None
     except ImportError as exc:
         raise MmdsError(f"{_safe(url)}: the backend for this scheme is not installed ({exc.name})") from None
     protocol = fs.protocol if isinstance(fs.protocol, tuple | list) else (fs.protocol,)
@@ -115,28 +129,50 @@ def open_store(url: str, storage_options: dict | None = None):
         import botocore.session
 
         if botocore.session.get_session().get_credentials() is None:
-            raise MmdsError(f"{_safe(url)}: no S3 credentials found: set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY "
-                            "(or AWS_PROFILE), or pass --storage-option anon=true for a public bucket")
+            raise MmdsRuntimeError(f"{_safe(url)}: no S3 credentials found: set AWS_ACCESS_KEY_ID and "
+                                   "AWS_SECRET_ACCESS_KEY (or AWS_PROFILE), or pass --storage-option anon=true for a "
+                                   "public bucket")
     return fs, root.rstrip("/")
 
 
-def _store_error(exc: BaseException, url: str) -> MmdsError:
-    """Backend exceptions -> one line without secrets."""
+def _store_error(exc: BaseException, url: str, storage_options: dict | None = None) -> MmdsError:
+    """Backend exceptions -> one line without secrets (see :func:`_secrets`)."""
     name = type(exc).__name__
-    text = str(exc)
-    for var in ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "HF_TOKEN", "AWS_ACCESS_KEY_ID"):
-        if os.environ.get(var):
-            text = text.replace(os.environ[var], "***")
+    text = _scrub(str(exc), _secrets(url, storage_options))
+    first = text.splitlines()[0][:300] if text.strip() else ""
+    full = disk_full(exc, _safe(url), "publish again (it uploads only what is missing)")  # a full folder store
+    if full is not None:
+        return full
     if name in ("NoCredentialsError", "PartialCredentialsError") or "Unable to locate credentials" in text:
-        return MmdsError(f"{_safe(url)}: no S3 credentials found: set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY "
-                         "(or AWS_PROFILE)")
+        return MmdsRuntimeError(f"{_safe(url)}: no S3 credentials found: set AWS_ACCESS_KEY_ID and "
+                                "AWS_SECRET_ACCESS_KEY (or AWS_PROFILE)")
     if "InvalidAccessKeyId" in text or "SignatureDoesNotMatch" in text or isinstance(exc, PermissionError):
-        return MmdsError(f"{_safe(url)}: access denied: check the credentials and the bucket's permissions")
+        return MmdsRuntimeError(f"{_safe(url)}: access denied: check the credentials and the bucket's permissions")
     if "NoSuchBucket" in text or (isinstance(exc, FileNotFoundError) and "bucket" in text.lower()):
-        return MmdsError(f"{_safe(url)}: the bucket does not exist: create it first")
+        return MmdsRuntimeError(f"{_safe(url)}: the bucket does not exist: create it first")
     if isinstance(exc, OSError | ConnectionError) or "Could not connect" in text or "EndpointConnection" in name:
-        return MmdsError(f"{_safe(url)}: storage unreachable ({name}: {text.splitlines()[0] if text else ''})")
-    return MmdsError(f"{_safe(url)}: {name}: {text.splitlines()[0] if text else ''}")
+        return MmdsRuntimeError(f"{_safe(url)}: storage unreachable ({name}: {first})")
+    return MmdsRuntimeError(f"{_safe(url)}: {name}: {first}")
+
+
+def _local_error(exc: BaseException, part: Path, dst: Path) -> MmdsRuntimeError | None:
+    """An error writing the download folder (not the store's): a full disk, a permission, ..."""
+    full = disk_full(exc, dst, f"pull again (it resumes from the verified files in {part.name})")
+    if full is not None:
+        return full
+    mine = [os.path.abspath(part), os.path.abspath(dst)]
+    seen = 0
+    while exc is not None and seen < 10:
+        name = getattr(exc, "filename", None) if isinstance(exc, OSError) else None
+        if isinstance(name, str | bytes):
+            f = os.path.abspath(os.fsdecode(name))
+            if any(f == m or f.startswith(m + os.sep) or m.startswith(f + os.sep) for m in mine):
+                if isinstance(exc, PermissionError):
+                    return MmdsRuntimeError(f"cannot write to {f}: permission denied: choose a folder you can write "
+                                            "to (or fix its permissions)")
+                return MmdsRuntimeError(f"cannot write to {f}: {exc.strerror or type(exc).__name__}")
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return None
 
 
 def _is_local(fs) -> bool:
@@ -145,19 +181,25 @@ def _is_local(fs) -> bool:
 
 
 def _object(root: str, sha: str) -> str:
+    if not _SHA256.fullmatch(sha):  # the manifest was checked; this is the last line of defence
+        raise MmdsRuntimeError(f"refusing object name {mf.show(sha, 40)}: not a sha256")
     return f"{root}/{OBJECTS}/{sha[:2]}/{sha}"
 
 
-def _atomic_write(fs, rpath: str, write) -> None:
+def _atomic_write(fs, rpath: str, write, sync_folder: bool = True) -> None:
     """``write(path)`` so that ``rpath`` holds the whole file or nothing: object stores write a PUT
-    atomically; on file systems a temporary file is renamed."""
+    atomically; on file systems a temporary file is fsynced and renamed (then its folder fsynced)."""
     if not _is_local(fs):
         write(rpath)
         return
     tmp = f"{rpath}.tmp-{uuid.uuid4().hex[:8]}"
-    fs.makedirs(rpath.rsplit("/", 1)[0], exist_ok=True)
+    folder = rpath.rsplit("/", 1)[0]
+    fs.makedirs(folder, exist_ok=True)
     write(tmp)
+    mf.fsync(tmp)
     fs.mv(tmp, rpath)
+    if sync_folder:
+        mf.fsync(folder, folder=True)
 
 
 def publish(src: str | Path, url: str, check: bool = True, storage_options: dict | None = None,
@@ -171,16 +213,18 @@ def publish(src: str | Path, url: str, check: bool = True, storage_options: dict
 
         rep = validate(src)
         if not rep.ok:
-            raise MmdsError(f"{src} does not validate ({rep.errors[0]}): run `mmds validate {src}` "
+            raise MmdsRuntimeError(f"{src} does not validate ({rep.errors[0]}): run `mmds validate {src}` "
                             "(and --repair) before publishing")
     man = build_manifest(src)
     if url.startswith("hf://"):
-        return _publish_hub(src, url, man)
+        from mmds.datasets.hub import publish_hub
+
+        return publish_hub(src, url, man)
     fs, root = open_store(url, storage_options)
     t0 = time.perf_counter()
     try:
         if not _is_local(fs) and not fs.exists(root.split("/", 1)[0]):
-            raise MmdsError(f"{_safe(url)}: the bucket does not exist: create it first")
+            raise MmdsRuntimeError(f"{_safe(url)}: the bucket does not exist: create it first")
         have = {p.rsplit("/", 1)[-1]: int(info.get("size", -1))
                 for p, info in fs.find(f"{root}/{OBJECTS}", detail=True).items()} if fs.exists(root) else {}
         todo = {}
@@ -192,8 +236,13 @@ def publish(src: str | Path, url: str, check: bool = True, storage_options: dict
         _atomic_write(fs, f"{root}/{MANIFEST}", lambda p: fs.pipe_file(p, data))
     except MmdsError:
         raise
+    except PermissionError as exc:
+        if _is_local(fs):  # a folder store: a file mode, not credentials
+            raise MmdsRuntimeError(f"cannot write to {exc.filename or _safe(url)}: permission denied: choose a "
+                                   "folder you can write to (or fix its permissions)") from None
+        raise _store_error(exc, url, storage_options) from None
     except Exception as exc:  # noqa: BLE001 - backend errors become one line
-        raise _store_error(exc, url) from None
+        raise _store_error(exc, url, storage_options) from None
     sent = sum(man["files"][rel]["size"] for rel in todo.values())
     return {"url": _safe(url), "files": len(man["files"]), "uploaded_files": len(todo), "uploaded_bytes": sent,
             "bytes": man["bytes"], "fingerprint": man["fingerprint"], "seconds": round(time.perf_counter() - t0, 2)}
@@ -203,10 +252,15 @@ def _upload(fs, src: Path, root: str, todo: dict[str, str], progress, workers: i
     if not todo:
         return
     if _is_local(fs):
+        folders = set()
         for sha, rel in todo.items():
-            _atomic_write(fs, _object(root, sha), lambda p, rel=rel: fs.put_file(str(src / rel), p))
+            _atomic_write(fs, _object(root, sha), lambda p, rel=rel: fs.put_file(str(src / rel), p),
+                          sync_folder=False)
+            folders.add(_object(root, sha).rsplit("/", 1)[0])
             if progress:
                 progress((src / rel).stat().st_size)
+        for folder in [*sorted(folders), f"{root}/{OBJECTS}", root]:  # the objects' names, before the manifest
+            mf.fsync(folder, folder=True)
         return
     # object stores: one batched put (the backend runs the transfers concurrently); each PUT is atomic
     items = list(todo.items())
@@ -219,123 +273,100 @@ def _upload(fs, src: Path, root: str, todo: dict[str, str], progress, workers: i
 
 
 def read_manifest(url: str, storage_options: dict | None = None) -> dict:
+    """The manifest at ``url``, checked whole (:func:`mmds.datasets.manifest.check`) before any download."""
     fs, root = open_store(url, storage_options)
     try:
         if not fs.exists(f"{root}/{MANIFEST}"):
             raise MmdsError(f"{_safe(url)} holds no {MANIFEST}: nothing was published there (or the first publish "
                             "was interrupted: run `mmds publish` again)")
-        man = json.loads(fs.cat_file(f"{root}/{MANIFEST}"))
+        data = fs.cat_file(f"{root}/{MANIFEST}", start=0, end=mf.MAX_MANIFEST_BYTES + 1)
     except MmdsError:
         raise
-    except json.JSONDecodeError:
-        raise MmdsError(f"{_safe(url)}/{MANIFEST} is not valid JSON: the store is damaged") from None
     except Exception as exc:  # noqa: BLE001
-        raise _store_error(exc, url) from None
-    if man.get("format") != FORMAT:
-        raise MmdsError(f"{_safe(url)}/{MANIFEST}: unknown format {man.get('format')!r} (expected {FORMAT})")
-    return man
+        raise _store_error(exc, url, storage_options) from None
+    return mf.parse(data, f"{_safe(url)}/{MANIFEST}")
 
 
 def pull(url: str, dst: str | Path, storage_options: dict | None = None, progress=None) -> dict:
     """Download the published dataset at ``url`` into ``dst`` (new or empty), every file verified."""
     dst = Path(dst)
-    if dst.exists() and any(dst.iterdir()):
+    if dst.is_symlink() or (dst.exists() and (not dst.is_dir() or any(dst.iterdir()))):
         raise MmdsError(f"{dst} is not empty: pull into a new folder")
     part = dst.with_name(dst.name + ".partial")
     t0 = time.perf_counter()
-    if url.startswith("hf://"):
-        man = _pull_hub(url, part)
-    else:
-        man = read_manifest(url, storage_options)
-        fs, root = open_store(url, storage_options)
-        try:
-            for rel, f in man["files"].items():
-                target = part / rel
-                if target.is_file() and target.stat().st_size == f["size"] and sha256_file(target) == f["sha256"]:
-                    continue  # an earlier, interrupted pull got it
-                target.parent.mkdir(parents=True, exist_ok=True)
-                tmp = target.with_name(target.name + ".tmp")
-                fs.get_file(_object(root, f["sha256"]), str(tmp))
-                tmp.replace(target)
-                if progress:
-                    progress(f["size"])
-        except FileNotFoundError:
-            raise MmdsError(f"{_safe(url)}: an object listed in the manifest is missing: the store is incomplete; "
-                            "publish again from the source") from None
-        except MmdsError:
-            raise
-        except Exception as exc:  # noqa: BLE001
-            raise _store_error(exc, url) from None
-    _verify(part, man, url)
-    if dst.exists():
-        dst.rmdir()
-    part.replace(dst)
+    try:
+        if url.startswith("hf://"):
+            from mmds.datasets.hub import pull_hub
+
+            man = pull_hub(url, part, dst)
+        else:
+            man = read_manifest(url, storage_options)  # all of it checked before anything is downloaded
+            _download(url, storage_options, man, part, dst, progress)
+        _verify(part, man, url)
+        if dst.exists():
+            dst.rmdir()
+        part.replace(dst)
+        mf.fsync(dst.parent, folder=True)
+    except MmdsError:
+        raise
+    except OSError as exc:  # the local side: the store's errors were translated in _download
+        raise _local_error(exc, part, dst) or MmdsRuntimeError(
+            f"cannot write to {dst}: {exc.strerror or type(exc).__name__}") from None
     return {"url": _safe(url), "out": str(dst.resolve()), "files": len(man["files"]), "bytes": man["bytes"],
             "fingerprint": man["fingerprint"], "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def _download(url: str, storage_options: dict | None, man: dict, part: Path, dst: Path, progress) -> None:
+    """Every listed object into ``part`` (kept: verified files of an earlier, interrupted pull)."""
+    fs, root = open_store(url, storage_options)
+    if part.is_symlink():
+        raise MmdsRuntimeError(f"{part} is a symlink: remove it and pull again")
+    if part.exists():
+        mf.prune(part, man["files"])  # only listed regular files stay (no symlinks, no .mmds/)
+    folders: set[Path] = set()
+    try:
+        for rel, f in man["files"].items():
+            target = part / rel
+            if target.is_file() and not target.is_symlink() and target.stat().st_size == f["size"] \
+                    and sha256_file(target) == f["sha256"]:
+                continue  # an earlier, interrupted pull got it
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if not mf.inside(part, target):
+                raise MmdsRuntimeError(f"{mf.show(rel)} would be written outside {part}: refusing it")
+            tmp = target.with_name(f"{target.name}.{uuid.uuid4().hex[:8]}.tmp")
+            try:
+                fs.get_file(_object(root, f["sha256"]), str(tmp))
+                mf.fsync(tmp)
+                tmp.replace(target)
+            finally:
+                tmp.unlink(missing_ok=True)  # a failed download leaves no half file
+            folders.update(p for p in target.parents if p == part or part in p.parents)
+            if progress:
+                progress(f["size"])
+        for folder in sorted(folders, key=lambda p: -len(p.parts)):
+            mf.fsync(folder, folder=True)
+    except MmdsError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        local = _local_error(exc, part, dst)
+        if local is not None:
+            raise local from None
+        if isinstance(exc, FileNotFoundError):
+            raise MmdsRuntimeError(f"{_safe(url)}: an object listed in the manifest is missing: the store is "
+                                   "incomplete; publish again from the source") from None
+        raise _store_error(exc, url, storage_options) from None
 
 
 def _verify(folder: Path, man: dict, url: str) -> None:
     for rel, f in man["files"].items():
         p = folder / rel
-        got = sha256_file(p) if p.is_file() else None
+        if mf.name_problem(rel) or not mf.inside(folder, p):  # never read or delete outside the download folder
+            raise MmdsRuntimeError(f"{_safe(url)}: {mf.show(rel)} is not a name inside the dataset: refusing it")
+        regular = p.is_file() and not p.is_symlink()
+        got = sha256_file(p) if regular else None
         if got != f["sha256"] or p.stat().st_size != f["size"]:
-            if p.is_file():
+            if regular:
                 p.unlink()  # never keep a file that does not match
-            raise MmdsError(f"{_safe(url)}: {rel} does not match the manifest (sha256 {str(got)[:12]}…, expected "
-                            f"{f['sha256'][:12]}…): the published copy is corrupt or was changed; nothing was "
-                            "written to the output folder")
-
-
-# ---- Hugging Face Hub ---------------------------------------------------------------------------
-def _hub_repo(url: str) -> str:
-    rest = url.removeprefix("hf://")
-    if not rest.startswith("datasets/") or rest.count("/") < 2:
-        raise MmdsError(f"{url}: expected hf://datasets/<owner>/<name>")
-    return "/".join(rest.split("/")[1:3])
-
-
-def _hub_token() -> str:
-    from huggingface_hub import get_token
-
-    token = get_token()
-    if not token:
-        raise MmdsError("no Hugging Face token: set HF_TOKEN or run `hf auth login`")
-    return token
-
-
-def _publish_hub(src: Path, url: str, man: dict) -> dict:
-    from huggingface_hub import HfApi
-
-    repo, token = _hub_repo(url), _hub_token()
-    t0 = time.perf_counter()
-    staged = src / LOCAL_STATE / MANIFEST
-    staged.write_text(json.dumps(man, indent=1))
-    try:
-        api = HfApi(token=token)
-        api.create_repo(repo, repo_type="dataset", exist_ok=True)
-        api.upload_folder(repo_id=repo, repo_type="dataset", folder_path=str(src), ignore_patterns=[f"{LOCAL_STATE}/*"],
-                          commit_message=f"mmds publish {man['fingerprint'][:12]}")
-        api.upload_file(path_or_fileobj=str(staged), path_in_repo=MANIFEST, repo_id=repo, repo_type="dataset",
-                        commit_message=f"mmds manifest {man['fingerprint'][:12]}")
-    except Exception as exc:  # noqa: BLE001
-        raise MmdsError(f"{url}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
-    return {"url": url, "files": len(man["files"]), "uploaded_files": len(man["files"]), "bytes": man["bytes"],
-            "uploaded_bytes": man["bytes"], "fingerprint": man["fingerprint"],
-            "seconds": round(time.perf_counter() - t0, 2)}
-
-
-def _pull_hub(url: str, part: Path) -> dict:
-    from huggingface_hub import snapshot_download
-
-    repo = _hub_repo(url)
-    try:
-        snapshot_download(repo_id=repo, repo_type="dataset", local_dir=str(part))
-    except Exception as exc:  # noqa: BLE001
-        raise MmdsError(f"{url}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
-    mp = part / MANIFEST
-    if not mp.is_file():
-        raise MmdsError(f"{url} holds no {MANIFEST}: it was not published with `mmds publish`")
-    man = json.loads(mp.read_text())
-    mp.unlink()
-    shutil.rmtree(part / ".cache", ignore_errors=True)  # huggingface_hub's download metadata
-    return man
+            raise MmdsRuntimeError(f"{_safe(url)}: {rel} does not match the manifest (sha256 {str(got)[:12]}…, "
+                                   f"expected {str(f['sha256'])[:12]}…): the published copy is corrupt or was changed; "
+                                   "nothing was written to the output folder")

@@ -210,9 +210,15 @@ def _check_orphans(root: Path, episodes: list[dict], rep: Report) -> None:
 
 def repair(root: str | Path) -> dict:
     """Finish or discard interrupted work and truncate to the longest valid prefix of episodes."""
+    from mmds.datasets.writelock import dataset_writer
+
+    with dataset_writer(root, "mmds validate --repair"):
+        return _repair(Path(root))
+
+
+def _repair(root: Path) -> dict:
     from mmds.datasets.collect import CollectConfig, _dataset_meta, _make_env
 
-    root = Path(root)
     removed = layout.clean_interrupted(root)
     saved = layout.state_dir(root) / "collect.json"
     merged: list[int] = []

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mmds.errors import MmdsError, choose
+from mmds.errors import MmdsError, MmdsRuntimeError, choose
 
 ENCODER_FORMAT = "mmds-encoder/1"
 
@@ -80,9 +80,12 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
     from safetensors.torch import load_file
 
     path = Path(path)
+    if not (path / "encoder.json").is_file() and (path / "encoder" / "encoder.json").is_file():
+        path = path / "encoder"  # a pretraining run folder: its exported encoder
     cfg_path = path / "encoder.json"
     if not cfg_path.is_file():
-        raise MmdsError(f"{path} is not an exported encoder (no encoder.json)")
+        raise MmdsError(f"{path} is not an exported encoder (no encoder.json): pass the encoder/ folder of a "
+                        "`mmds pretrain` run (or the run folder)")
     cfg = json.loads(cfg_path.read_text())
     if cfg.get("format") != ENCODER_FORMAT:
         raise MmdsError(f"{cfg_path}: unknown format {cfg.get('format')!r} (expected {ENCODER_FORMAT})")
@@ -90,6 +93,6 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
     try:
         enc.load_state_dict(load_file(str(path / "model.safetensors")))
     except (RuntimeError, OSError) as exc:
-        raise MmdsError(f"{path}: weights do not match encoder.json ({str(exc).splitlines()[0]})") from None
+        raise MmdsRuntimeError(f"{path}: weights do not match encoder.json ({str(exc).splitlines()[0]})") from None
     enc.mmds_config = {k: v for k, v in cfg.items()}
     return enc.to(device).eval()

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from mmds.checkpoint import load_checkpoint
 from mmds.errors import MmdsError, choose
 
 AUX_METHODS = ("a2c", "ae", "curl", "ddm", "deepmdp", "dmr")
@@ -70,7 +71,7 @@ def build_aux(method: str, source, action_dim: int, options: dict, seed: int, de
         raise MmdsError(f"--aux: {run} was pretrained with {resolved['action_dim']}-d actions, the task has "
                         f"{action_dim}")
     m, mcfg = build_method(pcfg, resolved["streams"], rgb, tuple(resolved["image_size"]), action_dim, device)
-    m.load_state_dict(torch.load(run / "checkpoint.pt", map_location=device, weights_only=True)["model"])
+    m.load_state_dict(load_checkpoint(run / "checkpoint.pt", device)["model"])
     m.cfg = mcfg
     return m
 

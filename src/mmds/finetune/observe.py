@@ -62,9 +62,15 @@ def _camera(feature: str) -> str:
     return name.removesuffix("_depth")
 
 
+SCRATCH_MODALITIES = ("rgb", "depth")  # of scratch / random when --modalities is not given
+
+
 def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...], size: int, frame_stack: int,
             depth_clip: float, seed: int) -> Source:
-    """``--encoder`` + the command's modalities -> a :class:`Source` (encoder built or loaded, on CPU)."""
+    """``--encoder`` + the command's modalities -> a :class:`Source` (encoder built or loaded, on CPU).
+
+    An exported encoder brings its own streams (``modalities`` empty: those; given: they must
+    match); a pretraining run folder stands for its ``encoder/``."""
     from mmds import encoders
 
     if encoder == "state":
@@ -72,6 +78,7 @@ def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...],
     if encoder == "blind":
         return Source("blind", ("state",), (), size, 1, {}, {})
     if encoder in ("scratch", "random"):
+        modalities = modalities or SCRATCH_MODALITIES
         mods = tuple(m for m in modalities if m in ("rgb", "depth", "events")) or ("rgb",)
         cams = cameras or ("fixed",)
         streams, norm = {}, {}
@@ -89,6 +96,7 @@ def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...],
         raise MmdsError(f"--encoder {encoder!r}: not an exported encoder folder nor one of "
                         f"{', '.join(KINDS)} (pretrain one with `mmds pretrain`)")
     enc = encoders.load(path)
+    path = path if (path / "encoder.json").is_file() else path / "encoder"  # a run folder: its encoder/
     cfg = enc.mmds_config
     stack = int(cfg.get("frame_stack", 1))
     streams = {f: int(c) // stack for f, c in cfg["streams"].items()}

@@ -25,9 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mmds.checkpoint import load_checkpoint
 from mmds.device import resolve_device
 from mmds.errors import MmdsError, choose
-from mmds.finetune.observe import BLIND_DIM, KINDS, ObservationPipe, Source, resolve, to_inputs
+from mmds.finetune.observe import BLIND_DIM, KINDS, SCRATCH_MODALITIES, ObservationPipe, Source, resolve, to_inputs
 
 ALGOS = ("sac", "ppo")
 #: DrQ's per-task SAC settings beyond action repeat (Kostrikov et al. 2020, Table 1): cheetah learns at 2e-4
@@ -42,7 +43,7 @@ class EvalConfig:
     mode: str = "frozen"
     algo: str = "sac"
     env: str = "dmc:cartpole-swingup"
-    modalities: tuple[str, ...] = ("rgb", "depth")
+    modalities: tuple[str, ...] = ()  # empty: an exported encoder's own; scratch / random rgb, depth
     cameras: tuple[str, ...] = ()
     size: int = 84
     frame_stack: int = 3  # scratch / random (an exported encoder brings its own)
@@ -289,7 +290,7 @@ class _Run:
 
     @staticmethod
     def _depth_clip(cfg: EvalConfig, seed: int) -> float:
-        if "depth" not in cfg.modalities or cfg.encoder not in ("scratch", "random"):
+        if "depth" not in (cfg.modalities or SCRATCH_MODALITIES) or cfg.encoder not in ("scratch", "random"):
             return 1.0
         from mmds.envs.dmc import DMCMultiModalEnv
 
@@ -373,7 +374,7 @@ class _Run:
         tmp.replace(self.ckpt)
 
     def load(self) -> dict:
-        ck = torch.load(self.ckpt, map_location=self.device, weights_only=False)
+        ck = load_checkpoint(self.ckpt, self.device)
         self.agent.load_state_dict(ck["agent"])
         self.agent.load_optim_state(ck["optim"])
         self.frame, self.episode, self.next_eval = ck["frame"], ck["episode"], ck["next_eval"]
@@ -591,7 +592,8 @@ def summarise(cfg: EvalConfig, results: list[dict], seconds: float) -> dict:
 
 
 def label(cfg: EvalConfig) -> str:
-    name = Path(cfg.encoder).parent.name if Path(cfg.encoder).is_dir() else cfg.encoder
+    p = Path(cfg.encoder)
+    name = (p.parent.name if (p / "encoder.json").is_file() else p.name) if p.is_dir() else cfg.encoder
     name += f"+{cfg.aux}" if cfg.aux else ""
     return f"{name} ({cfg.mode}, {cfg.algo})" if cfg.encoder not in ("state", "blind", "scratch") else \
         f"{name} ({cfg.algo})"

@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mmds.checkpoint import load_checkpoint
 from mmds.device import resolve_device
-from mmds.errors import MmdsError, choose
+from mmds.errors import MmdsError, MmdsRuntimeError, choose
 from mmds.versions import versions
 
 METHODS = ("a2c", "dmr", "ddm", "curl", "ae", "deepmdp", "random")
@@ -142,7 +143,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                 "dataset_fingerprint": cache.meta["fingerprint"], "versions": versions(), "command": sys.argv,
                 "world_size": dist.world, "precision": "bf16" if bf16 else "fp32", "action_dim": action_dim}
     if cfg.resume and ckpt_path.is_file():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        ck = load_checkpoint(ckpt_path, device)
         _check_resume(ck, cfg, out, cache.meta["fingerprint"])
         method.load_state_dict(ck["model"])
         if opt is not None:
@@ -188,7 +189,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
                 with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
                     loss, m = loss_fn(batch, gen)  # weights and optimiser state stay fp32
                 if not dist.all_finite(loss.item()):
-                    raise MmdsError(f"loss became {loss.item()} at step {step}: training stopped, the last good "
+                    raise MmdsRuntimeError(f"loss became {loss.item()} at step {step}: training stopped, the last good "
                                     f"checkpoint is {ckpt_path if ckpt_path.exists() else 'not written yet'}; "
                                     "lower --lr or check the data")
                 opt.zero_grad(set_to_none=True)

@@ -1,0 +1,194 @@
+"""What every command shares: consoles, value parsers, ``--config FILE``, ``--json`` and the
+entry point that turns errors into one ``error:`` line and an exit status.
+
+Exit status: 0 success; 2 a usage mistake (:class:`mmds.MmdsError`: bad option, unknown task,
+occupied output); 1 a runtime failure (:class:`mmds.errors.MmdsRuntimeError`, a full disk, a
+permission error, an unexpected exception); 130 interrupted. ``--debug`` anywhere on the command
+line (or ``MMDS_DEBUG=1``) also prints the traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tomllib
+import traceback
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from mmds.errors import MmdsError, MmdsRuntimeError, disk_full
+
+console = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
+
+
+# ---- value parsers ------------------------------------------------------------------------------
+def csv(value: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in value.split(",") if v.strip())
+
+
+def options(pairs: list[str]) -> dict:
+    """``key=value`` options; values parsed as JSON where they can be (numbers, booleans, lists)."""
+    parsed = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise MmdsError(f"--option {pair!r}: expected key=value (e.g. --option queue_size=4096)")
+        key, value = pair.split("=", 1)
+        try:
+            parsed[key.strip().replace("-", "_")] = json.loads(value)
+        except ValueError:
+            parsed[key.strip().replace("-", "_")] = value
+    return parsed
+
+
+def storage_options(pairs: list[str]) -> dict:
+    opts = options(pairs)
+    if "endpoint_url" in opts:  # s3fs takes it inside client_kwargs
+        opts.setdefault("client_kwargs", {})["endpoint_url"] = opts.pop("endpoint_url")
+    return opts
+
+
+def frames(value: str) -> int:
+    """``100k`` / ``1.5M`` / ``20000`` -> frames."""
+    v = str(value).strip().lower().replace("_", "")
+    mult = {"k": 1_000, "m": 1_000_000}.get(v[-1:], 1)
+    try:
+        n = float(v[:-1] if mult > 1 else v) * mult
+    except ValueError:
+        raise MmdsError(f"--frames {value!r}: expected a number such as 100k, 500000 or 1M") from None
+    return int(n)
+
+
+def image_size(value: str) -> tuple[int, int]:
+    """``84`` -> (84, 84); ``128x96`` (width x height) -> (96, 128) as (height, width)."""
+    try:
+        parts = [int(v) for v in value.lower().split("x")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2) or min(parts) < 1:
+        raise MmdsError(f"--size {value!r}: expected N or WxH in pixels, e.g. 84 or 128x96")
+    return (parts[0], parts[0]) if len(parts) == 1 else (parts[1], parts[0])
+
+
+# ---- --config FILE ------------------------------------------------------------------------------
+def read_config_file(path: str | Path) -> dict:
+    """A YAML or TOML mapping of option names to values."""
+    p = Path(path)
+    if not p.is_file():
+        raise MmdsError(f"--config {p}: no such file")
+    try:
+        text = p.read_text()
+        if p.suffix == ".toml":
+            data = tomllib.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+    except Exception as exc:  # noqa: BLE001 - yaml / toml / decode errors
+        raise MmdsError(f"--config {p}: cannot parse ({str(exc).splitlines()[0] if str(exc) else exc})") from None
+    if not isinstance(data, dict):
+        raise MmdsError(f"--config {p}: expected a mapping of option names to values")
+    return data
+
+
+def _load_config(ctx: typer.Context, param, value: str) -> str:
+    """Eager ``--config`` callback: the file's values become the command's defaults (so any option
+    given on the command line wins). Keys are the option names (``max-steps`` or ``max_steps``)."""
+    if not value or ctx.resilient_parsing:
+        return value
+    by_key = {}
+    for p in ctx.command.params:
+        if p.name in ("config", "as_json"):
+            continue
+        by_key[p.name] = p
+        for o in getattr(p, "opts", ()):
+            by_key[o.lstrip("-").replace("-", "_")] = p
+    defaults = {}
+    for key, v in read_config_file(value).items():
+        p = by_key.get(str(key).replace("-", "_"))
+        if p is None:
+            raise MmdsError(f"--config {value}: unknown option {key!r} for `mmds {ctx.info_name}` "
+                            f"(see `mmds {ctx.info_name} --help`)")
+        many = getattr(p, "multiple", False) or p.nargs == -1
+        if isinstance(v, list) and not many:
+            v = ",".join(map(str, v))  # comma-separated options
+        elif isinstance(v, dict) and many:
+            v = [f"{k}={json.dumps(x) if not isinstance(x, str) else x}" for k, x in v.items()]  # key=value options
+        elif many and not isinstance(v, list):
+            v = [v]
+        defaults[p.name] = v
+    ctx.default_map = {**(ctx.default_map or {}), **defaults}
+    return value
+
+
+ConfigOpt = Annotated[str, typer.Option("--config", is_eager=True, callback=_load_config,
+                                        help="YAML or TOML file with any of these options (names as here); options "
+                                        "given on the command line win.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout (for scripts).")]
+
+
+def emit(result: dict) -> None:
+    """The command's result as one JSON document on stdout."""
+    sys.stdout.write(json.dumps(result, indent=2, default=str) + "\n")
+    sys.stdout.flush()
+
+
+def warn(warnings: list[str]) -> None:
+    for w in warnings:
+        console.print(f"[bold yellow]warning:[/] {w}")
+
+
+# ---- entry point --------------------------------------------------------------------------------
+def _error(message: str, code: int, debug: bool) -> None:
+    if debug:
+        traceback.print_exc()
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True, markup=True)
+    sys.exit(code)
+
+
+def _output_folder() -> str:
+    """The command line's ``--out`` value (where a full disk most likely struck), else a generic name."""
+    argv = sys.argv[1:]
+    for i, a in enumerate(argv):
+        if a == "--out" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--out="):
+            return a.split("=", 1)[1]
+    return "the output folder"
+
+
+def _os_error(exc: OSError) -> MmdsRuntimeError:
+    """An OSError that escaped a command, as one line: a full disk, a permission, a missing file."""
+    full = disk_full(exc, exc.filename or _output_folder(), "run again (with --resume where the command has it)")
+    if full is not None:
+        return full
+    where = exc.filename or "a file"
+    if isinstance(exc, PermissionError):
+        return MmdsRuntimeError(f"cannot access {where}: permission denied: choose a folder you can write to "
+                                "(or fix its permissions)")
+    return MmdsRuntimeError(f"{exc.strerror or type(exc).__name__}: {where}")
+
+
+def main(app: typer.Typer) -> None:
+    """Run ``app``; errors become one ``error:`` line and the exit status above."""
+    debug = "--debug" in sys.argv[1:] or os.environ.get("MMDS_DEBUG") not in (None, "", "0")
+    sys.argv = [a for a in sys.argv if a != "--debug"]
+    try:
+        app()
+    except MmdsError as exc:
+        _error(str(exc).replace("[", r"\["), exc.exit_code, debug)
+    except KeyboardInterrupt:
+        _error("interrupted (run again with --resume where the command has it)", 130, debug)
+    except OSError as exc:
+        _error(str(_os_error(exc)).replace("[", r"\["), 1, debug)
+    except Exception as exc:  # noqa: BLE001 - a bug: one line, the traceback with --debug
+        full = disk_full(exc, _output_folder(), "run again (with --resume where the command has it)")
+        if full is not None:
+            _error(str(full).replace("[", r"\["), 1, debug)
+        text = str(exc).splitlines()[0] if str(exc) else ""
+        _error(f"unexpected {type(exc).__name__}: {text} (run again with --debug for the traceback, and please "
+               "report it)".replace("[", r"\["), 1, debug)
