@@ -350,7 +350,7 @@ def test_failed_import_leaves_nothing_and_errors_are_one_line(tmp_path):
 
 
 def test_option_map_and_bag_mismatch_errors_name_the_fix(tmp_path):
-    from mmds.cli.app import _image_size
+    from mmds.cli.common import image_size as _image_size
 
     bag = tmp_path / "bag"
     _write_bag(bag, bursts=((1.0, 2.0),))

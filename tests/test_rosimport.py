@@ -129,7 +129,7 @@ def test_inspect_lists_topics_and_writes_a_starter_map(tmp_path):
     (tmp_path / "junk.bag").write_bytes(b"#ROSBAG V2.0\n" + b"\x00" * 40)
     r = subprocess.run([sys.executable, "-m", "mmds", "import", str(tmp_path / "junk.bag"), "--inspect"],
                        capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2 and "not a readable bag" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 1 and "not a readable bag" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_event_packet_errors_name_the_topic():

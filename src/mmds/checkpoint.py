@@ -28,3 +28,24 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dic
     if not isinstance(state, dict):
         raise MmdsRuntimeError(f"{path}: not a checkpoint mmds wrote (expected a dict, got {type(state).__name__})")
     return state
+
+
+def save_checkpoint(state: dict, path: str | Path) -> None:
+    """Write ``state`` to ``path`` whole or not at all: serialised in memory first (so a full disk
+    surfaces as the OS's ENOSPC, not as torch's zip-writer error), fsynced, then renamed."""
+    import io
+    import os
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(buf.getbuffer())
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

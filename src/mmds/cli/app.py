@@ -214,8 +214,9 @@ def validate(
 
     if repair:
         result = V.repair(root)
-        out.print(f"repaired: merged {len(result['merged'])} staged episodes, kept {result['kept_episodes']} "
-                  f"episodes, removed {len(result['removed'])} leftovers")
+        if not as_json:
+            out.print(f"repaired: merged {len(result['merged'])} staged episodes, kept {result['kept_episodes']} "
+                      f"episodes, removed {len(result['removed'])} leftovers")
         report = result["report"]
     else:
         report = V.validate(root).to_dict()
@@ -358,6 +359,10 @@ def import_(
     task: Annotated[str, typer.Option(help="LeRobot task string (default: the bag's name).")] = "",
     size: Annotated[str, typer.Option(help="Resize images to N x N or WxH pixels (camera intrinsics scaled; "
                                       "events keep the sensor's resolution). Default: as recorded.")] = "",
+    max_fps: Annotated[float, typer.Option("--max-fps", help="Refuse frame rates above this (Hz): a corrupt stamp "
+                                           "or a 1 ns gap must not allocate billions of frames.")] = 1000.0,
+    max_frames: Annotated[int, typer.Option("--max-frames", help="Refuse episodes longer than this many frames.")]
+    = 1_000_000,
     config: ConfigOpt = "",
     as_json: JsonOpt = False,
 ) -> None:
@@ -383,7 +388,8 @@ def import_(
         raise MmdsError("give --out DIR (a new folder for the dataset), or --inspect to only list the topics")
     cfg = ImportConfig(bags=tuple(bags), out=out_dir, map=map_file or None, fps=fps or None, split=split or None,
                        gap_s=gap or None, time=time_base, skip_unknown=skip_unknown, depth_max=depth_max or None,
-                       codec=codec, task=task or None, size=image_size(size) if size else None)
+                       codec=codec, task=task or None, size=image_size(size) if size else None,
+                       max_fps=max_fps, max_frames=max_frames)
     with LazyBar(None, "messages", "importing", console) as advance:
         s = import_bags(cfg, progress=advance)
     if as_json:
@@ -401,6 +407,8 @@ def import_(
                       f"{r['error']['mean_ms']:.2f}", f"{r['error']['max_ms']:.2f}", str(r["events"]) if ev else "",
                       str(r["events_dropped"]) if ev else "")
     out.print(table)
+    if s.get("events_outside"):
+        out.print(f"[yellow]events dropped (outside the sensor):[/] {s['events_outside']}")
     for sk in s["skipped"]:
         out.print(f"[yellow]left out[/] {sk['topic']} ({sk['type']}): {sk['reason']}")
     if s["unmapped"]:
@@ -422,8 +430,6 @@ def spread_text(fs: dict) -> str:
 
 def main() -> None:
     """Console-script entry point (see :mod:`mmds.cli.common` for the exit statuses)."""
-    import mmds.cli.train  # noqa: F401 - registers pretrain, probe, eval and report
-
     _main(app)
 
 

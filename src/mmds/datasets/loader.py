@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from mmds.datasets.cache import DecodedCache
-from mmds.errors import MmdsError
+from mmds.errors import MmdsError, MmdsRuntimeError
 
 KINDS = ("obs", "transition")
 
@@ -69,6 +69,8 @@ class BatchLoader:
         if missing:
             raise MmdsError(f"the dataset has no image stream {missing[0]!r}: it has {', '.join(available)}")
         self.event_keys = [k for k in keys if k in cache.event_keys]
+        for k in self.event_keys:
+            _check_event_offsets(cache, k)
         self.streams = keys
         self.bounds = cache.episode_bounds if episodes is None else cache.episode_bounds[episodes]
         self.episode_start = np.zeros(cache.n_frames, np.int64)
@@ -219,6 +221,7 @@ class BatchLoader:
             slot = np.repeat(np.arange(M), counts)
             idx = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(starts, counts)
             e = ev[idx]
+            _check_on_sensor(key, e, H, W)
             span = np.maximum(t1 - t0, 1)[slot]
             ts = np.clip((nb - 1) * (e["t_ns"] - t0[slot]) / span, 0.0, nb - 1)
             lo = np.floor(ts).astype(np.int64)
@@ -309,6 +312,25 @@ class BatchLoader:
     def wait_fraction(self) -> float:
         """Fraction of batches after the first that the consumer had to wait for."""
         return self.waits / max(1, self.batches - 1)
+
+
+def _check_event_offsets(cache: DecodedCache, key: str) -> None:
+    """Frame ``i``'s events must be its own: the per-frame offsets cover exactly the dataset's frames
+    (a sidecar frame index past the end would shift every later frame's events)."""
+    _, off = cache.events(key)
+    if len(off) != cache.n_frames + 1:
+        raise MmdsRuntimeError(f"{key}: the event sidecar's frame indices reach frame {len(off) - 2}, the dataset "
+                               f"has {cache.n_frames} frames: the sidecar is corrupt; re-import or re-collect the "
+                               "dataset (`mmds validate` checks it)")
+
+
+def _check_on_sensor(key: str, e: np.ndarray, height: int, width: int) -> None:
+    """Refuse events off the ``width`` x ``height`` sensor: their flat voxel index would wrap into
+    another pixel, time bin or sample instead of failing."""
+    if len(e) and (int(e["x"].max()) >= width or int(e["y"].max()) >= height):
+        raise MmdsRuntimeError(f"{key}: the event sidecar has events outside the {width}x{height} sensor (x up to "
+                               f"{int(e['x'].max())}, y up to {int(e['y'].max())}): the dataset is corrupt; re-import "
+                               "it (`mmds import` drops such events) or re-collect it")
 
 
 def _rectangles(rng: np.random.Generator, shape: tuple, height: int, width: int, ratio: float) -> tuple:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmds.checkpoint import load_checkpoint
+from mmds.checkpoint import load_checkpoint, save_checkpoint
 from mmds.device import resolve_device
 from mmds.errors import MmdsError, choose
 from mmds.finetune.observe import BLIND_DIM, KINDS, SCRATCH_MODALITIES, ObservationPipe, Source, resolve, to_inputs
@@ -369,9 +369,7 @@ class _Run:
         state = {"agent": self.agent.state_dict(), "optim": self.agent.optim_state(), "frame": self.frame,
                  "episode": self.episode, "next_eval": self.next_eval, "rng": self.rng.bit_generator.state,
                  "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(), "lines": lines, **extra}
-        tmp = self.ckpt.with_name("checkpoint.pt.tmp")
-        torch.save(state, tmp)
-        tmp.replace(self.ckpt)
+        save_checkpoint(state, self.ckpt)
 
     def load(self) -> dict:
         ck = load_checkpoint(self.ckpt, self.device)

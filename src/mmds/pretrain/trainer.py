@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from mmds.checkpoint import load_checkpoint
+from mmds.checkpoint import save_checkpoint as write_checkpoint
 from mmds.device import resolve_device
 from mmds.errors import MmdsError, MmdsRuntimeError, choose
 from mmds.versions import versions
@@ -164,12 +165,10 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
         ranks = dist.gather_objects({"generator": gen.get_state(), "loader_rng": data_position})
         if not dist.main:
             return
-        tmp = ckpt_path.with_name("checkpoint.pt.tmp")
-        torch.save({"model": method.state_dict(), "optimizer": opt.state_dict() if opt else None, "step": step,
-                    "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                    "loader_rng": data_position, "ranks": ranks, "config": cfg.to_dict(),
-                    "dataset_fingerprint": cache.meta["fingerprint"]}, tmp)
-        tmp.replace(ckpt_path)
+        write_checkpoint({"model": method.state_dict(), "optimizer": opt.state_dict() if opt else None,
+                          "step": step, "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
+                          "loader_rng": data_position, "ranks": ranks, "config": cfg.to_dict(),
+                          "dataset_fingerprint": cache.meta["fingerprint"]}, ckpt_path)
 
     loss_fn = getattr(method, "loss", None)  # the random baseline has none
     if cfg.compile and loss_fn is not None:  # graph breaks (e.g. on the generator) run those parts eagerly

@@ -21,13 +21,18 @@ def frame_period_ns(fps: float) -> float:
     return 1e9 / fps
 
 
+def frame_count(t0: int, t_end: int, fps: float, cover: bool = False) -> int:
+    """How many frames :func:`frame_times` lays out over ``[t0, t_end]`` (ns) at ``fps`` (Hz),
+    computed without allocating them (check it against a cap first)."""
+    span = max(t_end - t0, 0) / frame_period_ns(fps)
+    return max(int(np.ceil(span - 1e-9) if cover else np.floor(span + 1e-9)) + 1, 1)
+
+
 def frame_times(t0: int, t_end: int, fps: float, cover: bool = False) -> np.ndarray:
     """``(K,) int64`` frame times from ``t0`` while ``t_k <= t_end`` (at least one frame); with
     ``cover``, one more frame where needed so that ``t_{K-1} >= t_end`` (every event gets a window)."""
-    dt = frame_period_ns(fps)
-    span = max(t_end - t0, 0) / dt
-    n = int(np.ceil(span - 1e-9) if cover else np.floor(span + 1e-9)) + 1
-    return t0 + np.round(np.arange(max(n, 1)) * dt).astype(np.int64)
+    n = frame_count(t0, t_end, fps, cover)
+    return t0 + np.round(np.arange(n) * frame_period_ns(fps)).astype(np.int64)
 
 
 def tolerance_ns(fps: float) -> int:
@@ -77,6 +82,19 @@ def split_at_gaps(times: np.ndarray, gap_ns: float) -> list[tuple[int, int]]:
     starts = np.concatenate([[0], cuts + 1])
     ends = np.concatenate([cuts, [len(times) - 1]])
     return [(int(times[a]), int(times[b])) for a, b in zip(starts, ends, strict=True)]
+
+
+def merge_runs(runs: list[tuple[int, int]], gap_ns: float) -> list[tuple[int, int]]:
+    """Join ``[(start_ns, end_ns)]`` runs (of several streams, any order) that overlap or lie at most
+    ``gap_ns`` apart: the same segments as :func:`split_at_gaps` of all their samples merged, without
+    merging the samples (each stream's runs come from its own sorted times)."""
+    out: list[list[int]] = []
+    for a, b in sorted(runs):
+        if out and a - out[-1][1] <= gap_ns:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return [(a, b) for a, b in out]
 
 
 def error_stats(err_ns: np.ndarray) -> dict:

@@ -15,7 +15,7 @@ import io
 
 import numpy as np
 
-from mmds.errors import MmdsError
+from mmds.errors import MmdsError, MmdsRuntimeError
 
 IMAGE_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "16uc1", "32fc1", "16sc1")
 
@@ -42,7 +42,7 @@ def image(topic: str, msg) -> tuple[str, np.ndarray]:
     item = np.dtype(dtype).itemsize
     data = np.frombuffer(bytes(msg.data), np.uint8)
     if step < w * ch * item or data.size < h * step:
-        raise MmdsError(f"topic {topic}: a {w}x{h} {enc} image needs {h * max(step, w * ch * item)} bytes, the "
+        raise MmdsRuntimeError(f"topic {topic}: a {w}x{h} {enc} image needs {h * max(step, w * ch * item)} bytes, the "
                         f"message has {data.size} (truncated or inconsistent step)")
     rows = data[: h * step].reshape(h, step)[:, : w * ch * item]
     order = ">" if msg.is_bigendian else "<"
@@ -85,7 +85,7 @@ def compressed_image(topic: str, msg) -> tuple[str, np.ndarray]:
     except MmdsError:
         raise
     except Exception as exc:  # noqa: BLE001 - Pillow raises many kinds for a corrupt image
-        raise MmdsError(f"topic {topic}: cannot decode the {msg.format!r} image ({len(data)} bytes: "
+        raise MmdsRuntimeError(f"topic {topic}: cannot decode the {msg.format!r} image ({len(data)} bytes: "
                         f"{type(exc).__name__})") from None
 
 

@@ -4,20 +4,31 @@ Two passes over each group of bags (one group per bag with ``split: bag``; all b
 timeline with ``split: gap``):
 
 1. every mapped message except images is decoded — low-dimensional values, events (stateful
-   packet decoders, fed in bag order), camera info, tf — and every message's header stamp and
-   receive time are kept; the first image of each topic is decoded to learn its kind and size.
+   packet decoders, fed in bag order; events outside the sensor's width x height are dropped and
+   counted there and then), camera info, tf — and every message's header stamp and receive time
+   are kept in compact columns (:mod:`mmds.rosimport.buffers`: the values' own bytes, no Python
+   object per value); the first image of each topic is decoded to learn its kind and size.
    Then the time base is chosen (``auto``: header stamps when every mapped message has one,
    else receive times), the group is cut into episodes, and each episode's frame times are laid
    out at ``fps`` over the span where every image and low-dimensional stream has data
-   (events alone: from the first to the last event), see :mod:`mmds.rosimport.align`;
+   (events alone: from the first to the last event), see :mod:`mmds.rosimport.align`. Events are
+   kept sorted by time, so an episode's events are a slice (a view, not a copy) written to the
+   sidecar one row group at a time;
 2. image messages are decoded in bag order — only those some frame shows — and each frame is
    written as soon as its images are in, so memory holds a few images, not the bag.
+
+Memory: the decoded events (13 bytes each, plus 8 for their sorted times) and low-dimensional
+values of one group of bags; never the raw messages or images. Nothing read from a bag sizes an
+allocation unchecked: the frame rate is capped (``max_fps``, 1000 Hz), an episode's frame count
+(``max_frames``, 1,000,000; counted before any frame time is laid out) and an event sensor's side
+(:data:`mmds.rosimport.events.MAX_SENSOR_SIDE`).
 
 Episodes are staged and committed as ``collect`` does (:mod:`mmds.datasets.layout`): until the
 final commit the folder has no ``meta/mmds.json`` and reads as incomplete (``.mmds/import.json``
 marks it; importing into it again replaces it); on an error the output folder is removed. The
-alignment report (per stream: samples, used, error mean / max in ms, events dropped) goes into
-``meta/mmds.json`` under ``import`` and is returned.
+alignment report (per stream: samples, used, error mean / max in ms, events kept, events dropped —
+outside every frame window or outside the sensor — and ``events_outside``, those of them outside
+the sensor) goes into ``meta/mmds.json`` under ``import`` and is returned.
 """
 
 from __future__ import annotations
@@ -26,6 +37,7 @@ import contextlib
 import dataclasses
 import gc
 import json
+import math
 import os
 import shutil
 import sys
@@ -38,10 +50,18 @@ import numpy as np
 from mmds.datasets import layout, lerobot_io
 from mmds.datasets.episode_writer import FastEpisodeDataset
 from mmds.datasets.features import lerobot_features, to_frame
-from mmds.datasets.sidecar import write_events
-from mmds.errors import MmdsError
+from mmds.datasets.writelock import dataset_writer
+from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.rosimport import align, decode
-from mmds.rosimport.events import PacketDecoder, event_array
+from mmds.rosimport.buffers import Column
+from mmds.rosimport.events import (
+    PACKET_ENCODINGS,
+    PacketDecoder,
+    event_array,
+    inside_sensor,
+    sensor_size,
+    write_sidecar,
+)
 from mmds.rosimport.inspect import open_reader
 from mmds.rosimport.mapping import ImportMap, TopicMap, auto_map, load_map, stream_name
 from mmds.sensors.events import EVENT_DTYPE
@@ -51,6 +71,8 @@ from mmds.versions import versions
 TIME_BASES = ("auto", "header", "receive")
 EVENT_BINS = 5
 DEFAULT_DEPTH_MAX = 10.0
+MAX_FPS = 1000.0  # Hz: the default cap on the frame rate (ImportConfig.max_fps)
+MAX_FRAMES = 1_000_000  # the default cap on one episode's frames (ImportConfig.max_frames)
 
 
 @dataclass
@@ -69,6 +91,8 @@ class ImportConfig:
     codec: str = "h264"
     task: str | None = None
     size: tuple[int, int] | None = None  # (height, width) images are resized to; None: as recorded
+    max_fps: float = MAX_FPS  # Hz; a higher --fps, or a bag whose images come faster, is refused
+    max_frames: int = MAX_FRAMES  # per episode; a longer episode (e.g. a wild timestamp) is refused
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -79,21 +103,24 @@ class _Topic:
     """Pass-1 record of one mapped topic."""
 
     map: TopicMap
-    stamps: list[int] = field(default_factory=list)
-    recv: list[int] = field(default_factory=list)
+    stamps: Column | np.ndarray = field(default_factory=lambda: Column(np.int64))  # ns; an array after pass 1
+    recv: Column | np.ndarray = field(default_factory=lambda: Column(np.int64))  # ns; an array after pass 1
     kind: str | None = None  # images: rgb | depth | segmentation
     shape: tuple[int, ...] | None = None  # as decoded
     resize: tuple[int, int] | None = None  # (height, width) written
-    values: list[np.ndarray] = field(default_factory=list)
+    values: Column | np.ndarray | None = None  # low-dimensional rows (N, D) float64; an array after pass 1
     names: list[str] | None = None
     decoder: PacketDecoder | None = None
-    events: list[np.ndarray] = field(default_factory=list)
-    size: tuple[int, int] | None = None  # events: (height, width)
+    events: Column | np.ndarray = field(default_factory=lambda: Column(EVENT_DTYPE))  # sorted by t after pass 1
+    t: np.ndarray | None = None  # events: their t_ns, contiguous (for searchsorted)
+    size: tuple[int, int] | None = None  # events: (height, width) of the sensor
+    unchecked: bool = False  # events: some were kept before the sensor size was known
+    outside: int = 0  # events dropped outside the sensor
     info: dict | None = None  # camera info
     transforms: dict = field(default_factory=dict)
     skipped: str | None = None
     times: np.ndarray | None = None  # chosen time base, per message (bag order)
-    assigned: np.ndarray | None = None  # events: which belong to some episode
+    spans: list[tuple[int, int]] = field(default_factory=list)  # events: [lo, hi) given to episodes
 
     @property
     def out_shape(self) -> tuple[int, ...]:
@@ -111,19 +138,13 @@ def _decode_first_pass(rec: _Topic, msg, t_recv: int) -> None:
             kind, arr = _image(tm, msg)
             rec.kind, rec.shape = kind, arr.shape
     elif fam == "events":
-        if tm.msgtype.endswith("EventPacket"):
-            rec.decoder = rec.decoder or PacketDecoder(tm.topic)
-            rec.events.append(rec.decoder.decode(msg))
-            rec.size = rec.decoder.size
-        else:
-            rec.events.append(event_array(msg))
-            rec.size = (int(msg.height), int(msg.width))
+        _decode_events(rec, msg)
     elif fam == "lowdim":
         vals, names = decode.lowdim(tm.msgtype, msg)
         if rec.names is None:
-            rec.names = names
+            rec.names, rec.values = names, Column(np.float64, len(names))
         elif len(vals) != len(rec.names):
-            raise MmdsError(f"topic {tm.topic}: message {len(rec.values)} has {len(vals)} values, the first had "
+            raise MmdsRuntimeError(f"topic {tm.topic}: message {len(rec.values)} has {len(vals)} values, the first had "
                             f"{len(rec.names)} (names {rec.names[:4]}...)")
         rec.values.append(vals)
     elif fam == "camera_info":
@@ -131,6 +152,55 @@ def _decode_first_pass(rec: _Topic, msg, t_recv: int) -> None:
     elif fam == "tf":
         for k, v in decode.transforms(msg).items():
             rec.transforms.setdefault(k, v)
+
+
+def _decode_events(rec: _Topic, msg) -> None:
+    """Decode one event message into ``rec.events``, dropping (and counting) events off the sensor."""
+    tm = rec.map
+    encodings = PACKET_ENCODINGS.get(tm.msgtype)
+    if encodings is not None:
+        rec.decoder = rec.decoder or PacketDecoder(tm.topic, encodings)
+        ev = rec.decoder.decode(msg)
+        rec.size = rec.size or rec.decoder.size
+    else:
+        ev = event_array(msg)
+        rec.size = rec.size or sensor_size(tm.topic, int(msg.height), int(msg.width))
+    if rec.size is None:  # no size in the messages (yet): checked against the camera's after pass 1
+        rec.unchecked = rec.unchecked or len(ev) > 0
+    else:
+        ev, n_out = inside_sensor(ev, rec.size)
+        rec.outside += n_out
+    rec.events.extend(ev)
+
+
+def _finish_pass1(recs: dict[str, _Topic]) -> None:
+    """Columns -> arrays; every event stream's sensor size known (from its messages, else from the
+    camera_info of its camera) and its events inside it."""
+    for r in recs.values():
+        r.stamps, r.recv = r.stamps.finish(), r.recv.finish()
+        if isinstance(r.values, Column):
+            r.values = r.values.finish()
+    for r in recs.values():
+        if r.map.family != "events":
+            continue
+        r.events = r.events.finish()
+        r.size = r.size or _camera_size(recs, r)
+        if r.unchecked:
+            r.events, n_out = inside_sensor(r.events, r.size)
+            r.outside += n_out
+
+
+def _camera_size(recs: dict[str, _Topic], r: _Topic) -> tuple[int, int]:
+    """(height, width) of the camera_info of event stream ``r``'s camera, for messages that give none."""
+    cam = stream_name_of(r.map)
+    for c in recs.values():
+        if c.map.family == "camera_info" and c.info and stream_name_of(c.map) == cam:
+            size = sensor_size(c.map.topic, int(c.info["height"]), int(c.info["width"]))
+            if size:
+                return size
+    raise MmdsRuntimeError(f"topic {r.map.topic}: the event messages give no sensor size (width and height 0) and "
+                           f"no camera_info of camera {cam} does: map the camera's CameraInfo topic to "
+                           f"camera_info.{cam} (--map), or leave the topic out")
 
 
 def _image(tm: TopicMap, msg) -> tuple[str, np.ndarray]:
@@ -141,7 +211,7 @@ def _image(tm: TopicMap, msg) -> tuple[str, np.ndarray]:
 
 def _bag_error(paths, exc: Exception) -> MmdsError:
     text = str(exc).splitlines()[0] if str(exc) else ""
-    return MmdsError(f"{', '.join(map(str, paths))}: the bag is truncated or corrupt ({type(exc).__name__}: "
+    return MmdsRuntimeError(f"{', '.join(map(str, paths))}: the bag is truncated or corrupt ({type(exc).__name__}: "
                      f"{text[:160]}); re-record or repair it (e.g. `ros2 bag reindex`)")
 
 
@@ -171,17 +241,17 @@ def _first_pass(paths: list[Path], imap: ImportMap, skip: bool, skipped: list[di
                 try:
                     msg = reader.deserialize(raw, c.msgtype)
                 except Exception as exc:  # noqa: BLE001 - a message that does not parse as its type
-                    err = MmdsError(f"topic {c.topic} ({c.msgtype}): message {len(rec.recv)} does not deserialise "
-                                    f"({type(exc).__name__}); the bag is corrupt or the type definition differs")
+                    err = (f"topic {c.topic} ({c.msgtype}): message {len(rec.recv)} does not deserialise "
+                           f"({type(exc).__name__}); the bag is corrupt or the type definition differs")
                     if not skip:
-                        raise MmdsError(f"{err}; use --skip-unknown to leave the topic out") from None
+                        raise MmdsRuntimeError(f"{err}; use --skip-unknown to leave the topic out") from None
                     rec.skipped = str(err)
                     continue
                 try:
                     _decode_first_pass(rec, msg, int(t_recv))
                 except MmdsError as exc:
-                    if not skip:
-                        raise MmdsError(f"{exc}" if "--skip-unknown" in str(exc) else
+                    if not skip:  # the same class: bad data stays a runtime error (exit 1)
+                        raise type(exc)(f"{exc}" if "--skip-unknown" in str(exc) else
                                         f"{exc}; use --skip-unknown to leave the topic out") from None
                     rec.skipped = str(exc)
         except MmdsError:
@@ -194,6 +264,7 @@ def _first_pass(paths: list[Path], imap: ImportMap, skip: bool, skipped: list[di
         if rec.skipped:
             skipped.append({"topic": topic, "type": rec.map.msgtype, "reason": rec.skipped})
             del recs[topic]
+    _finish_pass1(recs)
     return recs
 
 
@@ -201,39 +272,50 @@ def _first_pass(paths: list[Path], imap: ImportMap, skip: bool, skipped: list[di
 def _choose_time_base(recs: dict[str, _Topic], mode: str) -> str:
     if mode != "auto":
         return mode
-    return "header" if all(all(s > 0 for s in r.stamps) for r in recs.values()) else "receive"
+    return "header" if all(bool(np.all(r.stamps > 0)) for r in recs.values()) else "receive"
 
 
 def _apply_time_base(recs: dict[str, _Topic], base: str) -> None:
     for r in recs.values():
-        stamps, recv = np.asarray(r.stamps, np.int64), np.asarray(r.recv, np.int64)
+        stamps, recv = r.stamps, r.recv
         if base == "header" and np.any(stamps <= 0):
             raise MmdsError(f"topic {r.map.topic}: --time header, but its messages carry no header stamp "
                             "(use --time receive or auto)")
         r.times = stamps if base == "header" else recv
         if r.map.family == "events":
-            ev = np.concatenate(r.events) if r.events else np.zeros(0, EVENT_DTYPE)
+            ev = r.events
             if base == "receive" and len(stamps):  # decoders give the header clock: shift to receive time
                 ev["t_ns"] += int(recv[0] - stamps[0])
-            r.events = [ev]
+            if len(ev) > 1 and np.any(ev["t_ns"][1:] < ev["t_ns"][:-1]):  # in order already, as a rule
+                ev = ev[np.argsort(ev["t_ns"], kind="stable")]
+            r.events, r.t = ev, np.ascontiguousarray(ev["t_ns"])
 
 
 def _continuous(recs: dict[str, _Topic]) -> list[_Topic]:
     return [r for r in recs.values() if r.map.family in ("images", "lowdim")]
 
 
-def _sample_times(r: _Topic) -> np.ndarray:
-    return r.events[0]["t_ns"] if r.map.family == "events" else r.times
+def _sorted_times(r: _Topic) -> np.ndarray:
+    """A stream's sample times (ns), sorted (events are kept sorted)."""
+    return r.t if r.map.family == "events" else np.sort(r.times)
 
 
 def _segments(recs: dict[str, _Topic], split: str, gap_s: float) -> list[tuple[int, int]]:
-    streams = [r for r in recs.values() if r.map.family in ("images", "lowdim", "events")]
-    times = np.sort(np.concatenate([_sample_times(r) for r in streams])) if streams else np.zeros(0, np.int64)
-    if not len(times):
+    """(start, end) ns of each stretch of the group's samples; ``gap``: cut where no stream has a
+    sample for more than ``gap_s`` (each stream's runs, merged: the samples are never merged)."""
+    streams = [t for r in recs.values() if r.map.family in ("images", "lowdim", "events")
+               if len(t := _sorted_times(r))]
+    if not streams:
         return []
     if split == "gap":
-        return align.split_at_gaps(times, gap_s * 1e9)
-    return [(int(times[0]), int(times[-1]))]
+        return align.merge_runs([run for t in streams for run in align.split_at_gaps(t, gap_s * 1e9)], gap_s * 1e9)
+    return [(min(int(t[0]) for t in streams), max(int(t[-1]) for t in streams))]
+
+
+def _event_slice(t: np.ndarray, after: int, upto: int) -> tuple[int, int]:
+    """[lo, hi) of the sorted event times ``t`` with ``after < t <= upto`` (ns)."""
+    return (int(np.searchsorted(t, np.int64(after), side="right")),
+            int(np.searchsorted(t, np.int64(upto), side="right")))
 
 
 def _span(recs: dict[str, _Topic], seg: tuple[int, int]) -> tuple[int, int] | None:
@@ -241,9 +323,9 @@ def _span(recs: dict[str, _Topic], seg: tuple[int, int]) -> tuple[int, int] | No
     a, b = seg
     cont = _continuous(recs)
     if not cont:
-        ev = [(t := _sample_times(r))[(t >= a) & (t <= b)] for r in recs.values() if r.map.family == "events"]
-        ev = [e for e in ev if len(e)]
-        return (min(int(e.min()) for e in ev), max(int(e.max()) for e in ev)) if ev else None
+        ev = [(r.t, *_event_slice(r.t, a - 1, b)) for r in recs.values() if r.map.family == "events"]
+        ev = [(t[lo], t[hi - 1]) for t, lo, hi in ev if hi > lo]
+        return (min(int(e[0]) for e in ev), max(int(e[1]) for e in ev)) if ev else None
     firsts, lasts = [], []
     for r in cont:
         t = r.times[(r.times >= a) & (r.times <= b)]
@@ -321,6 +403,11 @@ def import_bags(cfg: ImportConfig, progress=None) -> dict:
         raise MmdsError(f"--time {cfg.time!r}: choose auto, header or receive")
     if cfg.fps is not None and not cfg.fps > 0:
         raise MmdsError(f"--fps must be positive, got {cfg.fps}")
+    if not (cfg.max_fps > 0 and cfg.max_frames >= 1):
+        raise MmdsError(f"--max-fps and --max-frames must be positive, got {cfg.max_fps} and {cfg.max_frames}")
+    if cfg.fps is not None and cfg.fps > cfg.max_fps:
+        raise MmdsError(f"--fps {cfg.fps:g} is above the cap of {cfg.max_fps:g} frames/s: give a lower --fps, or "
+                        "raise the cap with --max-fps")
     if cfg.codec not in lerobot_io.CODECS:
         raise MmdsError(f"unknown video codec {cfg.codec!r}: choose one of {', '.join(lerobot_io.CODECS)}")
     paths = [Path(b) for b in cfg.bags]
@@ -333,34 +420,47 @@ def import_bags(cfg: ImportConfig, progress=None) -> dict:
     if not any(firsts):
         raise MmdsError("every mapped topic was left out: " + "; ".join(f"{s['topic']}: {s['reason']}"
                                                                         for s in skipped))
-    fps = cfg.fps or _default_fps(firsts, own)
+    fps = cfg.fps or _default_fps(firsts, own, cfg.max_fps)
     if cfg.size is not None:
         if len(cfg.size) != 2 or min(cfg.size) < 1:
             raise MmdsError(f"--size {cfg.size}: expected N or WxH in pixels")
         for recs in firsts:
             for r in recs.values():
                 r.resize = tuple(cfg.size) if r.map.family == "images" else None
-    created = _prepare_out(root, cfg)
-    try:
-        return _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progress, t_start)
-    except BaseException:
-        gc.collect()
-        if created:
-            shutil.rmtree(root, ignore_errors=True)
-        else:
-            for p in list(root.iterdir()):
-                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
-        raise
+    with dataset_writer(root, "mmds import"):  # an interrupted import is replaced: never one still running
+        created = _prepare_out(root, cfg)
+        try:
+            return _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progress, t_start)
+        except BaseException:
+            gc.collect()
+            if created:
+                shutil.rmtree(root, ignore_errors=True)
+            else:
+                for p in list(root.iterdir()):
+                    shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
+            raise
 
 
-def _default_fps(firsts: list[dict[str, _Topic]], own: dict | None) -> float:
+def _default_fps(firsts: list[dict[str, _Topic]], own: dict | None, max_fps: float) -> float:
+    """The frame rate (Hz): an mmds MCAP's own, else the first image topic's median receive rate;
+    refused above ``max_fps`` (a corrupt clock would otherwise lay out billions of frames)."""
     if own and own.get("fps"):
-        return float(own["fps"])
+        fps = own["fps"]
+        if not (isinstance(fps, int | float) and 0 < fps <= max_fps):
+            raise MmdsRuntimeError(f"the bag's mmds.episode record gives fps {fps!r}, not a frame rate in "
+                                   f"(0, {max_fps:g}]: give --fps F")
+        return float(fps)
     for recs in firsts:
         for r in recs.values():
             if r.map.family == "images" and len(r.recv) > 1:
-                rate = 1e9 / float(np.median(np.diff(np.sort(np.asarray(r.recv)))))
-                return round(rate, 3)
+                gap = float(np.median(np.diff(np.sort(r.recv))))
+                if gap <= 0 or 1e9 / gap > max_fps:
+                    raise MmdsRuntimeError(
+                        f"topic {r.map.topic}: its images arrive {gap:g} ns apart (median), "
+                        f"{'infinitely many' if gap <= 0 else f'{1e9 / gap:.3g}'} frames/s, above the cap of "
+                        f"{max_fps:g}: the bag's receive times look corrupt; give --fps F (the frame rate to align "
+                        "to), or raise the cap with --max-fps")
+                return round(1e9 / gap, 3)
     raise MmdsError("give --fps (the frame rate to align every stream to): there is no image stream to take it from")
 
 
@@ -370,7 +470,7 @@ class _Episode:
     frame_t: np.ndarray
     holds: dict[str, np.ndarray]  # image topic -> message index (bag order) per frame
     lowdim: dict[str, np.ndarray]  # stream -> (K, D)
-    events: dict[str, tuple[np.ndarray, np.ndarray]]  # camera -> (events, frame index)
+    events: dict[str, np.ndarray]  # camera -> its events (a view, sorted by t_ns)
     bag: str
 
 
@@ -378,7 +478,7 @@ def _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progre
     topics = [t for t in imap.topics if any(t.topic in recs for recs in firsts)]
     report = {t.topic: {"topic": t.topic, "stream": t.stream, "type": t.msgtype, "messages": 0, "used": 0,
                         "align": {"images": "hold", "events": "window", "lowdim": t.align}.get(t.family, "spec"),
-                        "errors_ns": [], "events": 0, "events_dropped": 0} for t in topics}
+                        "errors_ns": [], "events": 0, "events_dropped": 0, "events_outside": 0} for t in topics}
     bases, episodes = [], []
     for gi, recs in enumerate(firsts):
         base = _choose_time_base(recs, cfg.time)
@@ -393,11 +493,14 @@ def _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progre
             span = _span(recs, seg)
             if span is None:
                 continue
-            episodes.append(_plan_episode(gi, recs, span, fps, report, ", ".join(map(str, groups[gi]))))
+            episodes.append(_plan_episode(gi, recs, span, fps, report, ", ".join(map(str, groups[gi])),
+                                          cfg.max_frames, base))
         for name, r in recs.items():
             if r.map.family == "events":
-                report[name]["used"] += len(r.recv)
-                report[name]["events_dropped"] += len(r.events[0]) - int(0 if r.assigned is None else r.assigned.sum())
+                rep = report[name]
+                rep["used"] += len(r.recv)
+                rep["events_dropped"] += len(r.events) - _covered(r.spans) + r.outside
+                rep["events_outside"] += r.outside
     if not episodes:
         raise MmdsError("no episode has data on every mapped stream at once (the streams' time ranges do not "
                         "overlap: try --time receive, or map fewer topics)")
@@ -418,7 +521,8 @@ def _write(cfg, root, imap, automatic, groups, firsts, fps, own, skipped, progre
     layout.commit(root, meta, True)
     committed = layout.committed_episodes(root)
     return {"out": str(root.resolve()), "episodes": len(committed), "frames": sum(e["frames"] for e in committed),
-            "events": sum(sum(e["events"].values()) for e in committed), "fps": fps, "time_base": sorted(set(bases)),
+            "events": sum(sum(e["events"].values()) for e in committed),
+            "events_outside": sum(r["events_outside"] for r in rows), "fps": fps, "time_base": sorted(set(bases)),
             "map": imap.to_dict(), "map_source": meta["import"]["map_source"], "streams": rows, "skipped": skipped,
             "unmapped": imap.unmapped,
             "bytes": lerobot_io.dir_size(root), "seconds": round(time.perf_counter() - t_start, 2)}
@@ -430,9 +534,57 @@ def _report_row(r: dict) -> dict:
     return row
 
 
+def _covered(spans: list[tuple[int, int]]) -> int:
+    """How many indices the ``[lo, hi)`` ranges cover together (overlaps counted once)."""
+    n, end = 0, 0
+    for lo, hi in sorted(spans):
+        lo = max(lo, end)
+        if hi > lo:
+            n, end = n + hi - lo, hi
+    return n
+
+
+def _iso(t_ns: int) -> str:
+    import datetime
+
+    try:
+        return datetime.datetime.fromtimestamp(t_ns / 1e9, datetime.UTC).strftime("%Y-%m-%d %H:%M:%S")
+    except (OverflowError, OSError, ValueError):
+        return f"{t_ns} ns"
+
+
+def _largest_jump(recs: dict[str, _Topic], span: tuple[int, int]) -> tuple[str, int, int]:
+    """(topic, from ns, to ns) of the longest silence of any stream inside ``span``."""
+    best = ("", span[0], span[0])
+    for r in recs.values():
+        if r.map.family in ("images", "lowdim", "events"):
+            t = _sorted_times(r)
+            t = t[(t >= span[0]) & (t <= span[1])]
+            if len(t) > 1:
+                i = int(np.argmax(np.diff(t)))
+                if t[i + 1] - t[i] > best[2] - best[1]:
+                    best = (r.map.topic, int(t[i]), int(t[i + 1]))
+    return best
+
+
+def _too_many_frames(recs: dict[str, _Topic], span: tuple[int, int], fps: float, n: int, cap: int, bag: str,
+                     base: str) -> MmdsRuntimeError:
+    topic, a, b = _largest_jump(recs, span)
+    jump = f"; topic {topic} jumps {(b - a) / 1e9:,.0f} s, from {_iso(a)} to {_iso(b)} (a corrupt stamp?)" \
+        if topic else ""
+    other = "receive" if base == "header" else "header"
+    return MmdsRuntimeError(f"{bag}: an episode of {n:,} frames ({(span[1] - span[0]) / 1e9:,.0f} s at {fps:g} "
+                            f"fps, {base} time), more than the cap of {cap:,}{jump}: cut it at gaps (--split gap), "
+                            f"try --time {other}, lower --fps, or raise the cap with --max-frames")
+
+
 def _plan_episode(gi: int, recs: dict[str, _Topic], span: tuple[int, int], fps: float, report: dict,
-                  bag: str) -> _Episode:
-    frame_t = align.frame_times(span[0], span[1], fps, cover=not _continuous(recs))
+                  bag: str, max_frames: int = MAX_FRAMES, base: str = "header") -> _Episode:
+    cover = not _continuous(recs)
+    n = align.frame_count(span[0], span[1], fps, cover)
+    if n > max_frames:  # before any array of that length exists
+        raise _too_many_frames(recs, span, fps, n, max_frames, bag, base)
+    frame_t = align.frame_times(span[0], span[1], fps, cover)
     tol = align.tolerance_ns(fps)
     holds, lowdim, events, parts = {}, {}, {}, {}
     for topic, r in recs.items():
@@ -445,7 +597,7 @@ def _plan_episode(gi: int, recs: dict[str, _Topic], span: tuple[int, int], fps: 
             rep["errors_ns"].append(age)
         elif fam == "lowdim":
             order = np.argsort(r.times, kind="stable")
-            t, v = r.times[order], np.stack(r.values)[order]
+            t, v = r.times[order], r.values[order]
             if r.map.align == "hold":
                 idx, err = align.hold(t, frame_t, tol)
                 vals = v[np.maximum(idx, 0)]
@@ -455,13 +607,12 @@ def _plan_episode(gi: int, recs: dict[str, _Topic], span: tuple[int, int], fps: 
                 rep["used"] += int(np.sum((t >= frame_t[0] - 1) & (t <= frame_t[-1] + 1)))
             rep["errors_ns"].append(err)
             parts.setdefault(r.map.stream, []).append(vals)
-        elif fam == "events":
-            ev = r.events[0]
-            fi = align.window(ev["t_ns"], frame_t, fps)
-            keep = fi >= 0
-            events[stream_name_of(r.map)] = (ev[keep], fi[keep])
-            r.assigned = keep if r.assigned is None else r.assigned | keep
-            rep["events"] += int(keep.sum())
+        elif fam == "events":  # the windows (t_0 - 1/fps, t_{K-1}]: a slice of the sorted events
+            after = int(frame_t[0]) - math.ceil(align.frame_period_ns(fps))  # exact in integers: t > t_0 - 1/fps
+            lo, hi = _event_slice(r.t, after, int(frame_t[-1]))
+            events[stream_name_of(r.map)] = r.events[lo:hi]
+            r.spans.append((lo, hi))
+            rep["events"] += hi - lo
     for stream, vals in parts.items():
         lowdim[stream] = np.concatenate(vals, axis=1)
     return _Episode(gi, frame_t, holds, lowdim, events, bag)
@@ -490,10 +641,13 @@ def _describe(firsts, topics: list[TopicMap], fps: float, own: dict | None, cfg:
         for k, r in f.items():
             ref = firsts[0].get(k, r)
             if r.out_shape != ref.out_shape:
-                raise MmdsError(f"topic {k}: images are {ref.out_shape} in one bag and {r.out_shape} in another "
+                raise MmdsRuntimeError(f"topic {k}: images are {ref.out_shape} in one bag and {r.out_shape} in another "
                                 "(--size makes them one size)")
+            if r.size != ref.size:
+                raise MmdsRuntimeError(f"topic {k}: the event sensor is {ref.size} (height, width) in one bag and "
+                                       f"{r.size} in another: import the bags separately")
             if r.names != ref.names:
-                raise MmdsError(f"topic {k}: values {ref.names} in one bag and {r.names} in another: import the "
+                raise MmdsRuntimeError(f"topic {k}: values {ref.names} in one bag and {r.names} in another: import the "
                                 "bags separately")
     own_streams = {s["key"]: s for s in own["spec"]["streams"]} if own else {}
     streams, cameras = [], {}
@@ -606,15 +760,11 @@ class _Sink:
 
             if isinstance(exc, av.error.FFmpegError):  # e.g. images below the encoder's minimum size
                 why = str(exc).rsplit(";", 1)[-1].strip()[:120]
-                raise MmdsError(f"the video encoder refused the images ({exc.strerror}; {why}): choose another "
+                raise MmdsRuntimeError(f"the video encoder refused the images ({exc.strerror}; {why}): choose another "
                                 "--size or --codec") from None
             raise
-        counts = {}
-        for cam, (ev, fi) in ep.events.items():
-            order = np.argsort(fi, kind="stable")
-            ev, fi = ev[order], fi[order]
-            write_events(partial / "events" / f"{cam}.parquet", np.split(ev, np.searchsorted(fi, np.arange(1, n))))
-            counts[cam] = int(len(ev))
+        counts = {cam: write_sidecar(partial / "events" / f"{cam}.parquet", ev, ep.frame_t)
+                  for cam, ev in ep.events.items()}
         record = {"episode_index": self.index, "seed": None, "frames": int(n), "t_ns_first": int(ep.frame_t[0]),
                   "t_ns_last": int(ep.frame_t[-1]), "event_cameras": sorted(ep.events), "mcap": False,
                   "events": counts, "bag": ep.bag, "bytes": lerobot_io.dir_size(partial)}
@@ -676,7 +826,7 @@ def _decoded_images(reader, paths, conns, recs, need, progress):
             rec = recs[c.topic]
             kind, arr = _image(tm, reader.deserialize(raw, c.msgtype))
             if arr.shape != rec.shape:
-                raise MmdsError(f"topic {c.topic}: image {i} is {arr.shape}, the first was {rec.shape}")
+                raise MmdsRuntimeError(f"topic {c.topic}: image {i} is {arr.shape}, the first was {rec.shape}")
             yield c.topic, i, decode.resize(kind, arr, rec.resize) if rec.resize else arr
     except MmdsError:
         raise

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from mmds.errors import MmdsError
+from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.rosimport.mapping import KIND, auto_map
 
 
@@ -43,7 +43,7 @@ def open_reader(paths: list[str | Path]):
         reader = AnyReader(ps, default_typestore=base_typestore())
         reader.open()
     except Exception as exc:  # noqa: BLE001 - rosbags raises its own errors for unreadable bags
-        raise MmdsError(f"{', '.join(map(str, ps))}: not a readable bag ({type(exc).__name__}: "
+        raise MmdsRuntimeError(f"{', '.join(map(str, ps))}: not a readable bag ({type(exc).__name__}: "
                         f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     return reader
 

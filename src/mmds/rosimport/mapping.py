@@ -14,11 +14,11 @@
     episodes: {split: bag, gap_s: 1.0}         # bag: one episode per bag; gap: split at time gaps
 
 Stream families and the message kinds they take: ``images.<name>`` (Image, CompressedImage),
-``events.<name>`` (EventPacket, dvs / prophesee EventArray), ``camera_info.<name>`` (CameraInfo),
-``state`` / ``physics`` / ``action`` / ``reward`` (JointState, Imu, Twist(Stamped), Odometry,
-std_msgs Float32 / Float64 (MultiArray)), ``tf`` (TFMessage). ``align`` of a low-dimensional
-stream: ``interpolate`` (linear, the default for state and physics) or ``hold`` (previous sample,
-the default for action and reward: a command holds until the next one).
+``events.<name>`` (EventPacket, event_array_msgs / dvs / prophesee EventArray),
+``camera_info.<name>`` (CameraInfo), ``state`` / ``physics`` / ``action`` / ``reward`` (JointState,
+Imu, Twist(Stamped), Odometry, std_msgs Float32 / Float64 (MultiArray)), ``tf`` (TFMessage).
+``align`` of a low-dimensional stream: ``interpolate`` (linear, the default for state and physics)
+or ``hold`` (previous sample, the default for action and reward: a command holds until the next one).
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ SPLITS = ("bag", "gap")
 KIND = {
     "sensor_msgs/msg/Image": "image", "sensor_msgs/msg/CompressedImage": "image",
     "sensor_msgs/msg/CameraInfo": "camera_info",
-    "event_camera_msgs/msg/EventPacket": "events", "dvs_msgs/msg/EventArray": "events",
+    "event_camera_msgs/msg/EventPacket": "events", "event_array_msgs/msg/EventArray": "events",
+    "dvs_msgs/msg/EventArray": "events",
     "prophesee_event_msgs/msg/EventArray": "events",
     "sensor_msgs/msg/JointState": "lowdim", "sensor_msgs/msg/Imu": "lowdim", "nav_msgs/msg/Odometry": "lowdim",
     "geometry_msgs/msg/Twist": "lowdim", "geometry_msgs/msg/TwistStamped": "lowdim",
