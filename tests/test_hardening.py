@@ -166,15 +166,25 @@ def test_exit_codes_and_debug(tmp_path):
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="mounting a tmpfs needs root")
-def test_a_full_disk_during_pretrain_is_one_line(data, tmp_path):
+@pytest.mark.parametrize("command", ["pretrain", "eval", "import"])
+def test_a_full_disk_is_one_line(data, tmp_path, command):
+    """pretrain, eval and import onto a full disk: the collect-style message, exit 1 (pull's is in
+    test_publish_hostile.py, collect's in test_collect.py)."""
+    from mmds_testutil import find_testdata
+
     mnt = tmp_path / "small"
     mnt.mkdir()
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True).returncode:
         pytest.skip("cannot mount a tmpfs here")
+    args = {"pretrain": ["pretrain", "ae", "--data", data, "--encoder", "conv4", "--steps", "2", "--batch-size", "4",
+                         "--no-tensorboard"],
+            "eval": ["eval", "--env", "dmc:cartpole-balance", "--size", "32", "--frames", "64", "--eval-every", "64",
+                     "--eval-episodes", "1", "--seeds", "1", "--option", "batch_size=8", "--option", "seed_steps=8",
+                     "--option", "hidden=16", "--checkpoint-every", "16"],
+            "import": ["import", find_testdata() / "evt3_ros1.bag", "--fps", "10"]}[command]
     try:
-        r = mmds("pretrain", "ae", "--data", data, "--encoder", "conv4", "--steps", "2", "--batch-size", "4",
-                 "--out", mnt / "run", "--no-tensorboard")
-        assert r.returncode == 1, r.stderr
+        r = mmds(*args, "--out", mnt / "run")
+        assert r.returncode == 1, r.stderr[-2000:]
         assert "disk full while writing to" in r.stderr and "Traceback" not in r.stderr
         assert r.stderr.strip().splitlines()[-1].startswith("error: disk full") and r.stderr.count("error:") == 1
     finally:
