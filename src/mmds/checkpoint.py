@@ -34,18 +34,9 @@ def save_checkpoint(state: dict, path: str | Path) -> None:
     """Write ``state`` to ``path`` whole or not at all: serialised in memory first (so a full disk
     surfaces as the OS's ENOSPC, not as torch's zip-writer error), fsynced, then renamed."""
     import io
-    import os
+
+    from mmds.datasets.layout import write_bytes_atomic
 
     buf = io.BytesIO()
     torch.save(state, buf)
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(buf.getbuffer())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_bytes_atomic(Path(path), buf.getbuffer())

@@ -71,13 +71,15 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def write_json_atomic(path: Path, data: dict) -> None:
-    """``path`` holds ``data`` whole or its old content: the file fsynced, renamed, its folder fsynced."""
+def write_bytes_atomic(path: Path, data: bytes | memoryview) -> None:
+    """``path`` holds ``data`` whole or its old content: written under a name unique to this process,
+    fsynced, renamed, its folder fsynced (a failure removes the temporary file)."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")  # unique per process
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     try:
-        with open(tmp, "w") as fh:
-            json.dump(data, fh, indent=2, default=str)
+        with open(tmp, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -85,6 +87,11 @@ def write_json_atomic(path: Path, data: dict) -> None:
         tmp.unlink(missing_ok=True)
         raise
     fsync_dir(path.parent)
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """``path`` holds ``data`` (as indented JSON) whole or its old content."""
+    write_bytes_atomic(path, json.dumps(data, indent=2, default=str).encode())
 
 
 def read_mmds_json(root: Path) -> dict | None:
