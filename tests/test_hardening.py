@@ -75,17 +75,18 @@ def test_policy_json_names_only_mmds_or_registered_classes(tmp_path):
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "refusing to import" in r.stderr and not (tmp_path / "d").exists()
-    for cls in ("subprocess:Popen", "builtins:eval", "mmds/../os:system", "mmds_evil:X", "os.path:join"):
+    for cls in ("subprocess:Popen", "builtins:eval", "mmds/../os:system", "mmdsevil:X", "os.path:join",
+                "mmds.__main__:X", "mmds.policies:make_policy"):
         with pytest.raises(MmdsError, match="refusing to import"):
             policy_class(cls, pol)
-    with pytest.raises(MmdsError, match="not a policy class"):
-        policy_class("mmds.policies:make_policy", pol)
 
 
 def test_a_registered_policy_class_loads(tmp_path):
+    from mmds.finetune.policy import AgentPolicy
     from mmds.policies import LinearPolicy, policy_class
 
     assert policy_class("mmds.policies:LinearPolicy", tmp_path) is LinearPolicy
+    assert policy_class("mmds.finetune.policy:AgentPolicy", tmp_path) is AgentPolicy
 
 
 def test_one_writer_per_dataset(tmp_path):
@@ -274,3 +275,68 @@ def test_progress_bars_fit_80_columns_and_keep_the_counts():
         lines = [x for x in lines if x.strip()]
         assert lines and all(len(x) <= 80 for x in lines), lines
         assert "123457/1000000 frames" in lines[-1] and "…" in lines[-1] and lines[-1].startswith("sac on /")
+
+
+def test_a_hostile_encoder_json_is_refused_before_anything_is_built(tmp_path):
+    from mmds import encoders
+    from mmds.errors import MmdsRuntimeError
+
+    base = {"format": "mmds-encoder/1", "arch": "conv4", "streams": {"observation.images.fixed": 3},
+            "image_size": [32, 32]}
+    for bad, match in ((dict(image_size=[4000, 4000]), "image_size"), (dict(streams={"../x": 3}), "streams"),
+                       (dict(streams={"observation.images.fixed": 10**6}), "streams"),
+                       (dict(kwargs={"feature_dim": 10**7}), "above 8192"), (dict(arch="os.system"), "arch"),
+                       (dict(kwargs={"bogus": 1}), "does not describe")):
+        (tmp_path / "encoder.json").write_text(json.dumps(base | bad))
+        with pytest.raises(MmdsRuntimeError, match=match):
+            encoders.load(tmp_path)
+    (tmp_path / "encoder.json").write_text("{not json")
+    with pytest.raises(MmdsRuntimeError, match="not valid JSON"):
+        encoders.load(tmp_path)
+
+
+def test_names_from_a_map_or_a_dataset_never_become_paths(tmp_path):
+    from mmds.datasets.sidecar import sidecar_path
+    from mmds.errors import MmdsError, MmdsRuntimeError
+    from mmds.rosimport.mapping import check_stream, stream_name
+
+    with pytest.raises(MmdsError, match="not a stream name"):
+        check_stream("/dvs/events", "dvs_msgs/msg/EventArray", "events.../../../../tmp/pwn")
+    assert stream_name("/a/../../b c/image_raw") == "b_c"
+    for cam in ("../x", "a/b", "", "x" * 65):
+        with pytest.raises(MmdsRuntimeError, match="not a plain name"):
+            sidecar_path(tmp_path, cam, 0)
+    assert sidecar_path(tmp_path, "fixed", 3).name == "episode-000003.parquet"
+
+
+def test_odd_episode_file_names_are_orphans_not_crashes(data, tmp_path):
+    import shutil
+
+    from mmds.datasets.validate import validate
+
+    root = tmp_path / "copy"
+    shutil.copytree(data, root, ignore=shutil.ignore_patterns(".mmds"))
+    (root / "mcap").mkdir(exist_ok=True)
+    (root / "mcap" / "episode-x.mcap").write_bytes(b"")
+    rep = validate(root)
+    assert rep.ok and any("belong to no committed episode" in w for w in rep.warnings)
+
+
+def test_one_lock_however_the_folder_is_named(tmp_path):
+    from mmds.datasets.writelock import dataset_writer
+    from mmds.errors import MmdsRuntimeError
+
+    (tmp_path / "real").mkdir()
+    (tmp_path / "alias").symlink_to(tmp_path / "real")
+    held = dataset_writer(tmp_path / "real", "mmds collect")
+    second = dataset_writer(tmp_path / "alias", "mmds import")
+    with held, pytest.raises(MmdsRuntimeError, match="is being written"), second:
+        pass
+
+
+def test_config_values_are_checked_against_the_file_and_markup_stays_text(tmp_path):
+    (tmp_path / "c.yaml").write_text("size: true\n")
+    r = mmds("collect", "--config", tmp_path / "c.yaml", "--out", tmp_path / "x")
+    assert r.returncode == 2 and "c.yaml: size: expected a value" in r.stderr and "Usage" not in r.stderr
+    r = mmds("validate", tmp_path / "x[/]y")
+    assert r.returncode == 1 and "x[/]y is not a folder" in r.stdout + r.stderr and "Traceback" not in r.stderr

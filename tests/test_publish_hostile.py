@@ -408,7 +408,7 @@ def test_unwritable_output_folder_is_named(world):
     finally:
         parent.chmod(0o700)
     line = one_error_line(r)
-    assert r.returncode == 1 and f"cannot write to {parent / 'out.partial'}: permission denied" in line, line
+    assert r.returncode == 1 and f"cannot write to {parent}" in line and "permission denied" in line, line
     assert "credentials" not in line
     line = one_error_line(w)
     assert w.returncode == 1 and f"cannot write to {parent}" in line and "permission denied" in line, line

@@ -9,7 +9,7 @@ Checkpoint interface (the evaluation issue's SAC agents export to it): a folder 
 ``policy.json`` with ``{"format": "mmds-policy/1", "class": "package.module:ClassName", ...}``
 and whatever weights that class needs. The class provides
 ``load(path: Path, config: dict, action_space) -> Policy``. A policy folder may come from anyone,
-so ``class`` is only ever a class of mmds itself (``mmds.…:Name``) or one that an installed
+so ``class`` is only ever one of mmds' own policy classes (:data:`BUILTIN`) or one that an installed
 package registers in the ``mmds.policies`` entry-point group (by its name or its ``module:Class``
 value); any other module is refused before it is imported. ``mmds.policies:LinearPolicy``
 (``a = tanh(W s + b)`` on the proprioceptive state, weights in ``policy.safetensors``) is the
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import re
 from importlib import metadata
 from pathlib import Path
 from typing import Protocol
@@ -143,23 +142,27 @@ def load_checkpoint(path: str | Path, action_space) -> Policy:
     return policy_class(str(config["class"]), path).load(path, config, action_space)
 
 
-_CLASS = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*")
+#: the policy classes mmds itself provides (policy.json "class" -> module, class name)
+BUILTIN = {"mmds.policies:LinearPolicy": ("mmds.policies", "LinearPolicy"),
+           "mmds.finetune.policy:AgentPolicy": ("mmds.finetune.policy", "AgentPolicy")}
 
 
 def policy_class(spec: str, path: Path) -> type:
-    """The class a policy.json names: ``mmds.<module>:<Class>`` or an entry point of the
-    ``mmds.policies`` group (its name or value); nothing else is imported."""
+    """The class a policy.json names: one of :data:`BUILTIN` or an entry point of the
+    ``mmds.policies`` group (its name or its ``module:Class`` value). No other name is ever imported
+    (not even another mmds module: importing some, e.g. ``mmds.__main__``, runs code)."""
     eps = {ep.name: ep for ep in metadata.entry_points(group="mmds.policies")}
     eps.update({ep.value.strip(): ep for ep in list(eps.values())})
     try:
-        if spec in eps:
-            cls = eps[spec].load()
-        elif _CLASS.fullmatch(spec) and spec.split(":", 1)[0].split(".")[0] == "mmds":
-            module_name, class_name = spec.split(":", 1)
+        if spec in BUILTIN:
+            module_name, class_name = BUILTIN[spec]
             cls = getattr(importlib.import_module(module_name), class_name)
+        elif spec in eps:
+            cls = eps[spec].load()
         else:
-            raise MmdsError(f"--policy {path}: policy.json names class {spec[:80]!r}, which is neither an mmds class "
-                            "nor registered in the 'mmds.policies' entry-point group: refusing to import it")
+            raise MmdsError(f"--policy {path}: policy.json names class {spec[:80]!r}, which is neither an mmds policy "
+                            f"({', '.join(BUILTIN)}) nor registered in the 'mmds.policies' entry-point group: refusing "
+                            "to import it")
     except (ImportError, AttributeError):
         raise MmdsError(f"--policy {path}: cannot import {spec[:80]!r}") from None
     if not isinstance(cls, type) or not callable(getattr(cls, "load", None)):

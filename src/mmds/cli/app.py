@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from mmds import __version__
@@ -175,7 +176,7 @@ def info(
     d = dataset_info(root)
     if as_json:
         return emit(d)
-    out.print(f"[bold]{d['root']}[/]  {d['env']} · condition {d['condition']} · profile {d['profile']} · "
+    out.print(f"[bold]{escape(d['root'])}[/]  {d['env']} · condition {d['condition']} · profile {d['profile']} · "
               f"{d['fps']:g} fps (LeRobot {d['lerobot_fps']}) · {', '.join(d['formats'])}")
     out.print(f"{d['episodes']} episodes, {d['frames']} frames, {d['events']} events, "
               f"{d['bytes'] / 2**20:.1f} MiB (" + ", ".join(f"{k} {v / 2**20:.1f}" for k, v in
@@ -226,9 +227,9 @@ def validate(
             raise typer.Exit(1)
         return
     for w in report["warnings"]:
-        out.print(f"[yellow]warning:[/] {w}")
+        out.print(f"[yellow]warning:[/] {escape(w)}")
     for e in report["errors"]:
-        out.print(f"[red]error:[/] {e}")
+        out.print(f"[red]error:[/] {escape(e)}")
     if report["ok"]:
         out.print(f"[bold green]valid[/]: {report['episodes']} episodes, {report['frames']} frames")
     else:
@@ -433,5 +434,7 @@ def main() -> None:
     _main(app)
 
 
-if __name__ == "__main__":
-    main()
+if __name__ == "__main__":  # python -m mmds.cli.app: run the package's app (train.py registered on it)
+    from mmds.cli import main as _package_main
+
+    _package_main()

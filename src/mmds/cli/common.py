@@ -19,6 +19,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from mmds.errors import MmdsError, MmdsRuntimeError, disk_full
 
@@ -114,12 +115,19 @@ def _load_config(ctx: typer.Context, param, value: str) -> str:
             raise MmdsError(f"--config {value}: unknown option {key!r} for `mmds {ctx.info_name}` "
                             f"(see `mmds {ctx.info_name} --help`)")
         many = getattr(p, "multiple", False) or p.nargs == -1
+        if isinstance(v, bool) != bool(getattr(p, "is_flag", False)) and not isinstance(v, list | dict):
+            want = "true or false" if getattr(p, "is_flag", False) else "a value, not true / false"
+            raise MmdsError(f"--config {value}: {key}: expected {want}, got {v!r}")
         if isinstance(v, list) and not many:
             v = ",".join(map(str, v))  # comma-separated options
         elif isinstance(v, dict) and many:
             v = [f"{k}={json.dumps(x) if not isinstance(x, str) else x}" for k, x in v.items()]  # key=value options
         elif many and not isinstance(v, list):
             v = [v]
+        try:
+            p.process_value(ctx, v)  # the option's own type check, reported against the file
+        except Exception as exc:  # noqa: BLE001 - click's BadParameter (typer vendors its own click)
+            raise MmdsError(f"--config {value}: {key}: {getattr(exc, 'message', None) or exc}") from None
         defaults[p.name] = v
     ctx.default_map = {**(ctx.default_map or {}), **defaults}
     return value
@@ -139,14 +147,14 @@ def emit(result: dict) -> None:
 
 def warn(warnings: list[str]) -> None:
     for w in warnings:
-        console.print(f"[bold yellow]warning:[/] {w}")
+        console.print(f"[bold yellow]warning:[/] {escape(w)}")
 
 
 # ---- entry point --------------------------------------------------------------------------------
 def _error(message: str, code: int, debug: bool) -> None:
     if debug:
         traceback.print_exc()
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True, markup=True)
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     sys.exit(code)
 
 
@@ -180,15 +188,15 @@ def main(app: typer.Typer) -> None:
     try:
         app()
     except MmdsError as exc:
-        _error(str(exc).replace("[", r"\["), exc.exit_code, debug)
+        _error(str(exc), exc.exit_code, debug)
     except KeyboardInterrupt:
         _error("interrupted (run again with --resume where the command has it)", 130, debug)
     except OSError as exc:
-        _error(str(_os_error(exc)).replace("[", r"\["), 1, debug)
+        _error(str(_os_error(exc)), 1, debug)
     except Exception as exc:  # noqa: BLE001 - a bug: one line, the traceback with --debug
         full = disk_full(exc, _output_folder(), "run again (with --resume where the command has it)")
         if full is not None:
-            _error(str(full).replace("[", r"\["), 1, debug)
+            _error(str(full), 1, debug)
         text = str(exc).splitlines()[0] if str(exc) else ""
         _error(f"unexpected {type(exc).__name__}: {text} (run again with --debug for the traceback, and please "
-               "report it)".replace("[", r"\["), 1, debug)
+               "report it)", 1, debug)

@@ -28,10 +28,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
 from mmds.datasets import fast_merge, lerobot_io
+from mmds.datasets.sidecar import sidecar_path
 from mmds.errors import MmdsRuntimeError
 
 LEROBOT_DIRS = ("data", "videos", "images")
@@ -47,6 +49,12 @@ def staging_dir(root: Path) -> Path:
 
 def episode_name(index: int) -> str:
     return f"episode-{index:06d}"
+
+
+def episode_index(name: str) -> int | None:
+    """``episode-000012`` (a file's stem or a folder's name) -> 12; anything else -> None."""
+    m = re.fullmatch(r"episode-(\d{6})", name)
+    return int(m.group(1)) if m else None
 
 
 def mmds_json_path(root: Path) -> Path:
@@ -110,8 +118,8 @@ def finished_staged(root: Path) -> dict[int, Path]:
     sd = staging_dir(root)
     if sd.is_dir():
         for p in sd.iterdir():
-            if p.is_dir() and p.name.startswith("episode-") and not p.name.endswith(".partial"):
-                out[int(p.name.split("-")[1])] = p
+            if p.is_dir() and episode_index(p.name) is not None:
+                out[episode_index(p.name)] = p
     return dict(sorted(out.items()))
 
 
@@ -164,7 +172,7 @@ def commit(root: Path, meta: dict, has_lerobot: bool, upto: int | None = None) -
     infos = [json.loads((staged[i] / "episode.json").read_text()) for i in new]
     for i, info in zip(new, infos, strict=True):
         for cam in info.get("event_cameras", []):
-            _link(staged[i] / "events" / f"{cam}.parquet", root / "events" / cam / f"{episode_name(i)}.parquet")
+            _link(staged[i] / "events" / f"{cam}.parquet", sidecar_path(root, cam, i))  # cam checked there
         if info.get("mcap"):
             _link(staged[i] / f"{episode_name(i)}.mcap", mcap_path(root, i))
     full_meta = dict(meta, episodes=episodes + infos)

@@ -292,6 +292,13 @@ def pull(url: str, dst: str | Path, storage_options: dict | None = None, progres
     dst = Path(dst)
     if dst.is_symlink() or (dst.exists() and (not dst.is_dir() or any(dst.iterdir()))):
         raise MmdsError(f"{dst} is not empty: pull into a new folder")
+    from mmds.datasets.writelock import dataset_writer
+
+    with dataset_writer(dst, "mmds pull"):  # two pulls into one folder would share DIR.partial
+        return _pull_locked(url, dst, storage_options, progress)
+
+
+def _pull_locked(url: str, dst: Path, storage_options: dict | None, progress) -> dict:
     part = dst.with_name(dst.name + ".partial")
     t0 = time.perf_counter()
     try:

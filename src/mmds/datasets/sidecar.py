@@ -8,13 +8,16 @@ exact event times live here (and in MCAP).
 
 from __future__ import annotations
 
+import numbers
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mmds.errors import MmdsRuntimeError
 from mmds.sensors.events import EVENT_DTYPE
 
 SCHEMA = pa.schema([("frame_index", pa.int32()), ("x", pa.uint16()), ("y", pa.uint16()), ("t_ns", pa.int64()),
@@ -22,6 +25,12 @@ SCHEMA = pa.schema([("frame_index", pa.int32()), ("x", pa.uint16()), ("y", pa.ui
 
 
 def sidecar_path(root: str | Path, camera: str, episode: int) -> Path:
+    """``root/events/<camera>/episode-XXXXXX.parquet``; ``camera`` (read from a dataset's JSON, which may
+    come from anywhere) must be a plain name, never a path."""
+    if not (isinstance(camera, str) and re.fullmatch(r"[A-Za-z0-9_]{1,64}", camera)) \
+            or not isinstance(episode, numbers.Integral) or isinstance(episode, bool) or not 0 <= episode < 10**6:
+        raise MmdsRuntimeError(f"{root}: event camera {str(camera)[:40]!r} / episode {str(episode)[:12]} is not a "
+                               "plain name and index: the dataset's meta/mmds.json is damaged or hostile")
     return Path(root) / "events" / camera / f"episode-{episode:06d}.parquet"
 
 

@@ -202,7 +202,7 @@ def _check_mcap(root: Path, meta: dict, rep: Report) -> None:
 def _check_orphans(root: Path, episodes: list[dict], rep: Report) -> None:
     n = len(episodes)
     orphans = [p for p in list(root.glob("mcap/episode-*.mcap")) + list(root.glob("events/*/episode-*.parquet"))
-               if int(p.stem.split("-")[1]) >= n]
+               if (i := layout.episode_index(p.stem)) is None or i >= n]
     if orphans:
         rep.warnings.append(f"{len(orphans)} files belong to no committed episode (e.g. "
                             f"{orphans[0].relative_to(root)}): `--repair` removes them")
@@ -234,7 +234,8 @@ def _repair(root: Path) -> dict:
         _truncate(root, kept)
     episodes = len(layout.committed_episodes(root))
     for p in list(root.glob("mcap/episode-*.mcap")) + list(root.glob("events/*/episode-*.parquet")):
-        if int(p.stem.split("-")[1]) >= episodes:
+        i = layout.episode_index(p.stem)
+        if i is None or i >= episodes:
             p.unlink()
             removed.append(str(p.relative_to(root)))
     return {"merged": merged, "kept_episodes": kept, "removed": removed, "report": validate(root).to_dict()}

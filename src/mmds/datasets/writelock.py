@@ -25,7 +25,7 @@ from mmds.errors import MmdsRuntimeError
 
 
 def lock_path(root: str | Path) -> Path:
-    root = Path(root).absolute()
+    root = Path(os.path.realpath(root))  # one lock however the folder is named (symlinks, .., relative)
     return root.with_name(f".{root.name}.mmds-lock")
 
 
@@ -42,11 +42,14 @@ def _holder_text(info: Path) -> str:
 def dataset_writer(root: str | Path, command: str) -> Iterator[None]:
     """Hold ``root``'s writer lock for the block, or raise (exit 1) naming the holder."""
     path = lock_path(root)
-    path.parent.mkdir(parents=True, exist_ok=True)
     info = path.with_name(path.name + ".json")
     lock = filelock.FileLock(str(path), timeout=0)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         lock.acquire()
+    except PermissionError:
+        raise MmdsRuntimeError(f"cannot write to {path.parent}: permission denied: choose a folder you can write to "
+                               "(or fix its permissions)") from None
     except filelock.Timeout:
         raise MmdsRuntimeError(f"{root} is being written by {_holder_text(info)}: wait for it to finish (or stop "
                                "it); one dataset folder takes one writer at a time") from None

@@ -13,6 +13,7 @@ An exported encoder is a folder::
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import torch
@@ -75,6 +76,44 @@ def export(encoder: nn.Module, path: str | Path, **extra) -> Path:
     return path
 
 
+MAX_SIDE, MAX_CHANNELS, MAX_STREAMS, MAX_WIDTH = 512, 64, 16, 8192
+_FEATURE = re.compile(r"observation\.(images|events)\.[A-Za-z0-9_]{1,64}")
+
+
+def check_config(cfg: object, where: Path) -> None:
+    """An encoder.json from anywhere is data: its architecture, streams, image size and any integer in
+    its kwargs are bounded before anything is built (a hostile one must not allocate gigabytes)."""
+    def bad(what: str) -> MmdsRuntimeError:
+        return MmdsRuntimeError(f"{where}: {what}: not an encoder mmds exported (refusing to build it)")
+
+    if not isinstance(cfg, dict):
+        raise bad("not a JSON object")
+    if cfg.get("format") != ENCODER_FORMAT:
+        raise MmdsError(f"{where}: unknown format {str(cfg.get('format'))[:40]!r} (expected {ENCODER_FORMAT})")
+    if cfg.get("arch") not in REGISTRY:
+        raise bad(f"arch {str(cfg.get('arch'))[:40]!r} is not one of {', '.join(REGISTRY)}")
+    streams, size, kwargs = cfg.get("streams"), cfg.get("image_size"), cfg.get("kwargs", {})
+    if not isinstance(streams, dict) or not 1 <= len(streams) <= MAX_STREAMS or not all(
+            isinstance(k, str) and _FEATURE.fullmatch(k) and type(c) is int and 1 <= c <= MAX_CHANNELS
+            for k, c in streams.items()):
+        raise bad(f"streams must map 1 to {MAX_STREAMS} observation.images|events.<name> features to 1 to "
+                  f"{MAX_CHANNELS} channels")
+    if not (isinstance(size, list) and len(size) == 2 and all(type(v) is int and 16 <= v <= MAX_SIDE for v in size)):
+        raise bad(f"image_size must be [H, W] with sides from 16 to {MAX_SIDE}")
+    if not isinstance(kwargs, dict):
+        raise bad("kwargs is not an object")
+
+    def ints(v: object) -> list[int]:
+        if isinstance(v, dict):
+            return [i for x in v.values() for i in ints(x)]
+        if isinstance(v, list):
+            return [i for x in v for i in ints(x)]
+        return [v] if type(v) is int else []
+
+    if any(abs(i) > MAX_WIDTH for i in ints(kwargs)):
+        raise bad(f"an integer in kwargs is above {MAX_WIDTH}")
+
+
 def load(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
     """An exported encoder, in eval mode, on ``device``."""
     from safetensors.torch import load_file
@@ -86,10 +125,16 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
     if not cfg_path.is_file():
         raise MmdsError(f"{path} is not an exported encoder (no encoder.json): pass the encoder/ folder of a "
                         "`mmds pretrain` run (or the run folder)")
-    cfg = json.loads(cfg_path.read_text())
-    if cfg.get("format") != ENCODER_FORMAT:
-        raise MmdsError(f"{cfg_path}: unknown format {cfg.get('format')!r} (expected {ENCODER_FORMAT})")
-    enc = build(cfg["arch"], cfg["streams"], tuple(cfg["image_size"]), **cfg.get("kwargs", {}))
+    try:
+        cfg = json.loads(cfg_path.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise MmdsRuntimeError(f"{cfg_path}: not valid JSON ({str(exc)[:80]})") from None
+    check_config(cfg, cfg_path)
+    try:
+        enc = build(cfg["arch"], cfg["streams"], tuple(cfg["image_size"]), **cfg.get("kwargs", {}))
+    except (TypeError, ValueError, KeyError, ZeroDivisionError, RuntimeError) as exc:
+        raise MmdsRuntimeError(f"{cfg_path}: does not describe an encoder mmds builds ({type(exc).__name__}: "
+                               f"{str(exc)[:100]})") from None
     try:
         enc.load_state_dict(load_file(str(path / "model.safetensors")))
     except (RuntimeError, OSError) as exc:

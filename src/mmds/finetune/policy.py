@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmds.errors import MmdsError
+from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.policies import POLICY_FORMAT
 
 
@@ -72,6 +72,7 @@ class AgentPolicy:
         from mmds.finetune.ppo import PPO, PPOConfig
         from mmds.finetune.sac import Actor, SACConfig
 
+        _check_config(config, path)
         if int(np.prod(action_space.shape)) != config["action_dim"]:
             raise MmdsError(f"{path}: a policy for {config['action_dim']}-d actions ({config['env']}), this task has "
                             f"{int(np.prod(action_space.shape))}")
@@ -115,3 +116,26 @@ class AgentPolicy:
             a = self.actor(h)[0].numpy()
         a = np.clip(a, -1, 1)
         return (self.low + (a + 1) * 0.5 * (self.high - self.low)).astype(np.float32)
+
+
+def _check_config(config: dict, path: Path) -> None:
+    """A policy folder may come from anyone: the sizes it asks to build are bounded, its agent options
+    are the agent's own, before anything is allocated."""
+    from mmds.encoders import MAX_SIDE, MAX_WIDTH
+    from mmds.finetune.ppo import PPOConfig
+    from mmds.finetune.sac import SACConfig
+
+    def bad(what: str) -> MmdsRuntimeError:
+        return MmdsRuntimeError(f"{path}/policy.json: {what}: not a policy mmds exported (refusing to load it)")
+
+    if config.get("algo") not in ("sac", "ppo"):
+        raise bad(f"algo {str(config.get('algo'))[:20]!r} is not sac or ppo")
+    for key, hi in (("action_dim", 256), ("feature_dim", MAX_WIDTH), ("size", MAX_SIDE), ("frame_stack", 16)):
+        if type(config.get(key)) is not int or not 1 <= config[key] <= hi:
+            raise bad(f"{key} must be an integer from 1 to {hi}")
+    agent = config.get("agent")
+    fields = {f.name for f in dataclasses.fields(SACConfig if config["algo"] == "sac" else PPOConfig)}
+    if not isinstance(agent, dict) or set(agent) - fields:
+        raise bad(f"agent options must be {config['algo']}'s")
+    if any(type(v) is int and abs(v) > 1 << 20 for v in agent.values()) or agent.get("hidden", 1) > MAX_WIDTH:
+        raise bad(f"an agent size is above the limits (hidden at most {MAX_WIDTH})")

@@ -384,7 +384,7 @@ def _mmds_metadata(paths: list[Path]) -> dict | None:
 def _prepare_out(root: Path, cfg: ImportConfig) -> bool:
     """Make ``root`` ready (an interrupted import there, with no committed dataset, is replaced)."""
     interrupted = (layout.state_dir(root) / "import.json").is_file() and layout.read_mmds_json(root) is None
-    if interrupted:
+    if interrupted and {p.name for p in root.iterdir()} <= {".mmds", "meta", "data", "videos", "images", "events"}:
         shutil.rmtree(root)
     if root.exists() and (not root.is_dir() or any(root.iterdir())):
         raise MmdsError(f"output folder {root} is not empty: choose a new --out")

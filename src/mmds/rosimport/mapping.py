@@ -23,6 +23,7 @@ or ``hold`` (previous sample, the default for action and reward: a command holds
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -82,7 +83,8 @@ class ImportMap:
 def stream_name(topic: str) -> str:
     """A camera-ish name for a topic: ``/front/color/image_raw`` -> ``front``."""
     parts = [p for p in topic.strip("/").split("/") if p.lower() not in _DROP]
-    return (parts[-1] if parts else topic.strip("/").split("/")[0]).replace(".", "_").replace("-", "_") or "camera"
+    name = parts[-1] if parts else topic.strip("/").split("/")[0]
+    return re.sub(r"[^A-Za-z0-9_]", "_", name)[:64] or "camera"  # a bag's topic becomes a folder name
 
 
 def default_stream(topic: str, msgtype: str) -> str | None:
@@ -140,9 +142,11 @@ def check_stream(topic: str, msgtype: str, stream: str) -> None:
     head = stream.split(".", 1)[0]
     want = {"images": "image", "segmentation": "image", "events": "events", "camera_info": "camera_info",
             "tf": "tf"}.get(head, "lowdim" if stream in LOWDIM_STREAMS else None)
-    if want is None or (head in ("images", "events", "camera_info", "segmentation") and "." not in stream):
+    named = head in ("images", "events", "camera_info", "segmentation")
+    if want is None or (named and not re.fullmatch(r"[A-Za-z0-9_]{1,64}", stream.split(".", 1)[-1])):
         raise MmdsError(f"map: topic {topic}: stream {stream!r} is not a stream name (images.<name>, "
-                        f"events.<name>, camera_info.<name>, segmentation.<name>, {', '.join(LOWDIM_STREAMS)}, tf)")
+                        f"events.<name>, camera_info.<name>, segmentation.<name> with <name> of letters, digits and _; "
+                        f"{', '.join(LOWDIM_STREAMS)}, tf)")
     if kind is None:
         raise MmdsError(f"map: topic {topic}: message type {msgtype} is not one mmds imports; leave the topic out "
                         "of the map (or use --skip-unknown)")
