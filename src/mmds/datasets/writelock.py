@@ -55,8 +55,11 @@ def dataset_writer(root: str | Path, command: str) -> Iterator[None]:
                                "it); one dataset folder takes one writer at a time") from None
     try:
         tmp = info.with_name(f"{info.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "command": command,
-                                   "argv": sys.argv[:8], "since": time.strftime("%Y-%m-%dT%H:%M:%S")}))
+        with open(tmp, "w") as fh:  # every rename of ours follows an fsync
+            fh.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "command": command,
+                                 "argv": sys.argv[:8], "since": time.strftime("%Y-%m-%dT%H:%M:%S")}))
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, info)
         yield
     finally:
