@@ -63,20 +63,6 @@ def fsync(path: str | Path, folder: bool = False) -> None:
         os.close(fd)
 
 
-def _write_local(path: Path, data: bytes) -> None:
-    """``path`` holds ``data`` whole or keeps its old content: a temporary file fsynced, then renamed."""
-    tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    fsync(path.parent, folder=True)
-
-
 def local_files(root: Path) -> list[Path]:
     """Every file to publish under ``root`` (``.mmds/`` left out), sorted. A symlink is published as
     the regular file it points to when that file is inside the dataset; a symlink to a folder, to
@@ -150,7 +136,9 @@ def build_manifest(root: str | Path) -> dict:
         new_cache[rel] = [*key, sha]
         files[rel] = {"size": st.st_size, "sha256": sha}
     if cache_p.parent.is_dir():
-        _write_local(cache_p, json.dumps(new_cache).encode())
+        from mmds.datasets.layout import write_bytes_atomic
+
+        write_bytes_atomic(cache_p, json.dumps(new_cache).encode())
     return {"format": FORMAT, "files": files, "fingerprint": fingerprint(files),
             "bytes": sum(v["size"] for v in files.values()),
             "versions": {k: v for k, v in versions().items() if k in ("mmds-toolkit", "lerobot", "python")},
