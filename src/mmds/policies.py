@@ -1,4 +1,5 @@
-"""Behaviour policies for data collection: random, Ornstein–Uhlenbeck, and saved checkpoints.
+"""Behaviour policies for data collection: random, Ornstein–Uhlenbeck, the task's expert (nav: the
+shortest-path follower), and saved checkpoints.
 
 Every policy implements :class:`Policy`: ``reset(seed)`` at the start of an episode and
 ``act(obs) -> action`` (float32, inside the action bounds). :func:`make_policy` adds
@@ -37,18 +38,42 @@ class Policy(Protocol):
     def act(self, obs: dict) -> np.ndarray: ...
 
 
+def n_discrete(action_space) -> int:
+    """The number of actions of a ``Discrete`` space (nav ``actions=discrete``), 0 for a ``Box``."""
+    return int(getattr(action_space, "n", 0) or 0)
+
+
 class RandomPolicy:
-    """Uniform random actions inside the bounds."""
+    """Uniform random actions inside the bounds (a uniformly drawn index for a discrete space)."""
 
     def __init__(self, action_space):
-        self.low, self.high = action_space.low, action_space.high
+        self.n = n_discrete(action_space)
+        self.low, self.high = getattr(action_space, "low", None), getattr(action_space, "high", None)
         self.rng = np.random.default_rng(0)
 
     def reset(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
 
     def act(self, obs: dict) -> np.ndarray:
+        if self.n:
+            return np.array([self.rng.integers(self.n)], np.float32)
         return self.rng.uniform(self.low, self.high).astype(np.float32)
+
+
+class ExpertPolicy:
+    """The task's own shortest-path follower (``env.expert_action()``: nav tasks), e.g. with ``--noise``
+    for demonstrations of mixed quality."""
+
+    def __init__(self, env):
+        if not callable(getattr(env, "expert_action", None)):
+            raise MmdsError(f"--policy expert: {getattr(env, 'env_id', 'this task')} has no expert (nav: tasks do)")
+        self.env = env
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def act(self, obs: dict) -> np.ndarray:
+        return np.asarray(self.env.expert_action(), np.float32).reshape(-1)
 
 
 class OUPolicy:
@@ -58,6 +83,8 @@ class OUPolicy:
     """
 
     def __init__(self, action_space, theta: float = 0.15, sigma: float = 0.3):
+        if n_discrete(action_space):
+            raise MmdsError("--policy ou needs continuous actions: use random or expert for discrete ones")
         self.low, self.high = action_space.low, action_space.high
         self.theta, self.sigma = theta, sigma
         self.rng = np.random.default_rng(0)
@@ -74,11 +101,13 @@ class OUPolicy:
 
 
 class NoisyPolicy:
-    """Wraps a policy with Gaussian action noise of std ``noise`` x half-range, clipped to bounds."""
+    """Wraps a policy with Gaussian action noise of std ``noise`` x half-range, clipped to bounds; for a
+    discrete space ``noise`` is the probability of a uniformly random action instead (epsilon-greedy)."""
 
     def __init__(self, inner: Policy, action_space, noise: float):
         self.inner, self.noise = inner, noise
-        self.low, self.high = action_space.low, action_space.high
+        self.n = n_discrete(action_space)
+        self.low, self.high = getattr(action_space, "low", None), getattr(action_space, "high", None)
         self.rng = np.random.default_rng(0)
 
     def reset(self, seed: int) -> None:
@@ -87,6 +116,8 @@ class NoisyPolicy:
 
     def act(self, obs: dict) -> np.ndarray:
         a = self.inner.act(obs)
+        if self.n:
+            return np.array([self.rng.integers(self.n)], np.float32) if self.rng.random() < self.noise else a
         half = (self.high - self.low) / 2
         return np.clip(a + self.noise * half * self.rng.standard_normal(a.shape), self.low, self.high).astype(
             np.float32
@@ -170,12 +201,15 @@ def policy_class(spec: str, path: Path) -> type:
     return cls
 
 
-def make_policy(spec: str, action_space, noise: float = 0.0) -> Policy:
-    """``random``, ``ou`` or a checkpoint folder, with optional Gaussian ``noise``."""
+def make_policy(spec: str, action_space, noise: float = 0.0, env=None) -> Policy:
+    """``random``, ``ou``, ``expert`` (the task's shortest-path follower: needs ``env``) or a checkpoint
+    folder, with optional Gaussian ``noise``."""
     if noise < 0:
         raise MmdsError(f"--noise must be >= 0, got {noise}")
     if spec == "random":
         policy: Policy = RandomPolicy(action_space)
+    elif spec == "expert":
+        policy = ExpertPolicy(env)
     elif spec == "ou":
         policy = OUPolicy(action_space)
     else:

@@ -12,7 +12,19 @@ from rich.markup import escape
 from rich.table import Table
 
 from mmds import __version__
-from mmds.cli.common import ConfigOpt, JsonOpt, console, csv, emit, frames, image_size, out, storage_options, warn
+from mmds.cli.common import (
+    ConfigOpt,
+    JsonOpt,
+    console,
+    csv,
+    emit,
+    frames,
+    image_size,
+    options,
+    out,
+    storage_options,
+    warn,
+)
 from mmds.cli.common import main as _main
 from mmds.cli.progress import LazyBar
 from mmds.errors import MmdsError
@@ -113,16 +125,21 @@ def demo(
 
 @app.command()
 def collect(
-    env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task> (see `mmds envs`).")] = "dmc:cartpole-swingup",
+    env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task> or nav:pointgoal (see `mmds envs`).")]
+    = "dmc:cartpole-swingup",
     modalities: Annotated[str, typer.Option(help="Comma-separated: rgb,depth,segmentation,events,state.")]
     = "rgb,depth,state",
     cameras: Annotated[str, typer.Option(help="Comma-separated camera names or ids (default: the task's usual one).")]
     = "",
-    size: Annotated[int, typer.Option(help="Image side in pixels.")] = 84,
+    size: Annotated[str, typer.Option(help="Image size: N or WxH pixels (default 84; nav 160x128).",
+                                      show_default=False)] = "",
+    env_option: Annotated[list[str], typer.Option("--env-option", help="Task option key=value (repeatable; nav: "
+                                                  "layouts=train|test, collision=terminate|count, "
+                                                  "actions=continuous|discrete, arena=14x8, ...).")] = [],  # noqa: B006
     episodes: Annotated[int, typer.Option(help="Episodes to record (the total, when resuming).")] = 10,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Recorded frames per episode.")] = 100,
-    policy: Annotated[str, typer.Option(help="random, ou (Ornstein-Uhlenbeck) or a policy checkpoint folder.")]
-    = "random",
+    policy: Annotated[str, typer.Option(help="random, ou (Ornstein-Uhlenbeck), expert (nav: shortest-path "
+                                        "follower) or a policy checkpoint folder.")] = "random",
     noise: Annotated[float, typer.Option(help="Gaussian action noise, std as a fraction of the action half-range.")]
     = 0.0,
     condition: Annotated[str, typer.Option(help="normal, midnight, dazzling, noisy, occlusion (or a+b).")] = "normal",
@@ -147,7 +164,9 @@ def collect(
     from mmds.datasets.collect import CollectConfig
     from mmds.datasets.collect import collect as run_collect
 
-    values = {"env": env, "modalities": csv(modalities), "cameras": csv(cameras) or None, "size": size,
+    hw = image_size(size) if size else ((128, 160) if env.startswith("nav:") else (84, 84))
+    values = {"env": env, "modalities": csv(modalities), "cameras": csv(cameras) or None,
+              "size": hw[0] if hw[0] == hw[1] else hw, "env_options": options(env_option),
               "episodes": episodes, "max_steps": max_steps, "policy": policy, "noise": noise,
               "condition": condition, "seed": seed, "format": csv(format), "workers": workers, "out": out_dir,
               "resume": resume, "profile": profile, "events": events, "event_tensor": event_tensor,
@@ -269,8 +288,10 @@ def envs() -> None:
 
     for t in dmc_tasks():
         table.add_row(t, str(default_action_repeat(parse_env_id(t)[0])))
+    table.add_row("nav:pointgoal", "1 (0.1 s steps; --env-option layouts=train|test, collision=terminate|count, "
+                  "actions=continuous|discrete)")
     out.print(table)
-    out.print("conditions:    " + ", ".join(CONDITIONS) + "  (combine with '+')")
+    out.print("conditions:    " + ", ".join(CONDITIONS) + "  (combine with '+'; nav also layouts=train|test|SEED)")
     out.print("event presets: " + ", ".join(EVENT_PRESETS))
     out.print("profiles:      " + ", ".join(PROFILES))
 

@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 
 from mmds.cli.app import app, spread_text
-from mmds.cli.common import ConfigOpt, JsonOpt, console, csv, emit, options, out, warn
+from mmds.cli.common import ConfigOpt, JsonOpt, console, csv, emit, image_size, options, out, warn
 from mmds.cli.common import frames as parse_frames
 from mmds.cli.progress import LazyBar
 from mmds.errors import MmdsError
@@ -108,18 +108,25 @@ def probe(
 @app.command(name="eval")
 def eval_(
     encoder: Annotated[str, typer.Option(help="An exported encoder folder (e.g. runs/a2c/encoder), or scratch "
-                                         "(fresh conv4 trained by RL), random (frozen untrained conv4), state, "
-                                         "blind.")] = "scratch",
+                                         "(fresh conv4 trained by RL), got (fresh goal-guided transformer, GoT-SAC), "
+                                         "random (frozen untrained conv4), state, blind.")] = "scratch",
     mode: Annotated[str, typer.Option(help="frozen (features cached in the replay buffer) or finetune (DrQ-style: "
                                       "the critic trains the encoder).")] = "frozen",
     algo: Annotated[str, typer.Option(help="sac or ppo.")] = "sac",
-    env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task>.")] = "dmc:cartpole-swingup",
-    modalities: Annotated[str, typer.Option(help="Image modalities (rgb,depth,events). Default: an exported "
-                                            "encoder's own streams; rgb,depth for scratch / random.",
-                                            show_default=False)] = "",
+    env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task> or nav:pointgoal.")] = "dmc:cartpole-swingup",
+    modalities: Annotated[str, typer.Option(help="Image modalities (rgb,depth,events; gray for --encoder got). "
+                                            "Default: an exported encoder's own streams; rgb,depth for scratch / "
+                                            "random / got.", show_default=False)] = "",
     cameras: Annotated[str, typer.Option(help="Cameras for scratch / random (default: the task's usual one).")]
     = "",
-    size: Annotated[int, typer.Option(help="Image size for scratch / random.")] = 84,
+    size: Annotated[str, typer.Option(help="Image size for scratch / random / got: N or WxH pixels (default 84; "
+                                      "nav 160x128).", show_default=False)] = "",
+    frame_stack: Annotated[int, typer.Option("--frame-stack", help="Frames stacked for scratch / random / got "
+                                             "(0: 3, got 1; 4 with rgb gives GoT's 4RGB).")] = 0,
+    fusion: Annotated[str, typer.Option(help="--encoder got: early, parallel or late (Depth Matters §3.4).")]
+    = "early",
+    env_option: Annotated[list[str], typer.Option("--env-option", help="Task option key=value (repeatable), e.g. "
+                                                  "actions=discrete, collision=count.")] = [],  # noqa: B006
     condition: Annotated[str, typer.Option(help="Training condition (see `mmds envs`).")] = "normal",
     eval_conditions: Annotated[str, typer.Option("--eval-conditions", help="Comma-separated evaluation "
                                                  "conditions (held-out ones included).")] = "normal",
@@ -127,9 +134,10 @@ def eval_(
     = "100k",
     seeds: Annotated[int, typer.Option(help="Number of seeds.")] = 3,
     seed: Annotated[int, typer.Option(help="First seed.")] = 0,
-    eval_every: Annotated[str, typer.Option("--eval-every", help="Frames between evaluations.")] = "10k",
+    eval_every: Annotated[str, typer.Option("--eval-every", help="Frames between evaluations (default 10k; nav "
+                                            "15k, about 50 episodes).", show_default=False)] = "",
     eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="Deterministic episodes per evaluation "
-                                               "and condition.")] = 10,
+                                               "and condition (0: 10; nav 50).")] = 0,
     action_repeat: Annotated[int, typer.Option("--action-repeat", help="0: the task's usual (cartpole 8).")] = 0,
     parallel: Annotated[int, typer.Option(help="Seeds run in this many processes.")] = 1,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda[:N].")] = "auto",
@@ -153,9 +161,12 @@ def eval_(
     """Train SAC or PPO on an encoder's features online; evaluate on several conditions over seeds."""
     from mmds.finetune import EvalConfig, evaluate
 
+    hw = image_size(size) if size else (0, 0)
     cfg = EvalConfig(encoder=encoder, mode=mode, algo=algo, env=env, modalities=csv(modalities),
-                     cameras=csv(cameras), size=size, condition=condition, eval_conditions=csv(eval_conditions),
-                     frames=parse_frames(frames), seeds=seeds, seed=seed, eval_every=parse_frames(eval_every),
+                     cameras=csv(cameras), size=hw[0] if hw[0] == hw[1] else hw, frame_stack=frame_stack,
+                     fusion=fusion, env_options=options(env_option), condition=condition,
+                     eval_conditions=csv(eval_conditions), frames=parse_frames(frames), seeds=seeds, seed=seed,
+                     eval_every=parse_frames(eval_every) if eval_every else 0,
                      eval_episodes=eval_episodes, action_repeat=action_repeat or None, parallel=parallel,
                      device=device, checkpoint_every=parse_frames(checkpoint_every), out=out_dir, resume=resume,
                      aux=aux, aux_weight=aux_weight, aux_options=options(aux_option), options=options(option))
@@ -188,12 +199,17 @@ def report(
     r = run_report(runs, out_dir, reps=reps)
     if as_json:
         return emit(r)
+    from mmds.finetune.report import NAV_COLUMNS
+
+    nav = [k for k in NAV_COLUMNS if any(f"{k}_mean" in row for row in r["rows"])]
     table = Table(title="final return (last evaluation)")
-    for col in ("run", "condition", "seeds", "mean ± std", "IQM [95% CI]"):
+    for col in ("run", "condition", "seeds", "mean ± std", "IQM [95% CI]", *(NAV_COLUMNS[k] for k in nav)):
         table.add_column(col, justify="left" if col in ("run", "condition") else "right")
     for row in r["rows"]:
+        extra = [f"{row[f'{k}_mean']:.2f} ± {row[f'{k}_std']:.2f}" if row.get(f"{k}_mean") is not None else "–"
+                 for k in nav]
         table.add_row(row["run"], row["condition"], str(row["seeds"]), f"{row['mean']:.1f} ± {row['std']:.1f}",
-                      f"{row['iqm']:.1f} [{row['iqm_ci_low']:.1f}, {row['iqm_ci_high']:.1f}]")
+                      f"{row['iqm']:.1f} [{row['iqm_ci_low']:.1f}, {row['iqm_ci_high']:.1f}]", *extra)
     out.print(table)
     out.print(f"report: {r['out']} (report.md, report.csv, report.json)")
-    out.print(f"figure: {r['figure']}")
+    out.print(f"figures: {', '.join(r['figures'])}")

@@ -36,8 +36,8 @@ FORMATS = ("lerobot", "mcap")
 #: ``LeRobotDataset`` add_frame / save_episode (the reference; always used for PNG image storage).
 WRITERS = ("fast", "lerobot")
 #: Options that must match when resuming (the rest may change: episodes, workers, resume).
-_RESUME_FIXED = ("env", "modalities", "cameras", "size", "max_steps", "policy", "noise", "condition", "seed",
-                 "format", "profile", "events", "event_repr", "event_tensor", "codec", "rgb_storage",
+_RESUME_FIXED = ("env", "env_options", "modalities", "cameras", "size", "max_steps", "policy", "noise", "condition",
+                 "seed", "format", "profile", "events", "event_repr", "event_tensor", "codec", "rgb_storage",
                  "action_repeat", "event_subframes", "occlusion")
 
 
@@ -69,6 +69,7 @@ class CollectConfig:
     action_repeat: int | None = None
     event_subframes: bool = False
     occlusion: float | None = None
+    env_options: dict = field(default_factory=dict)  # task options (nav: layouts, collision, actions, ...)
     extra: dict = field(default_factory=dict)
 
     def validate(self) -> CollectConfig:
@@ -100,11 +101,14 @@ def _make_env(cfg: CollectConfig):
     return make_env(cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.size,
                     condition=cfg.condition, seed=cfg.seed, action_repeat=cfg.action_repeat,
                     profile=cfg.profile, events=cfg.events, event_repr=cfg.event_repr,
-                    event_subframes=cfg.event_subframes, occlusion=cfg.occlusion)
+                    event_subframes=cfg.event_subframes, occlusion=cfg.occlusion, env_options=dict(cfg.env_options))
 
 
 def dataset_features(cfg: CollectConfig, env) -> dict:
-    feats = lerobot_features(env.spec_streams, env.action_space.shape[0], cfg.rgb_storage, cfg.event_tensor)
+    from mmds.policies import n_discrete
+
+    action_dim = 1 if n_discrete(env.action_space) else env.action_space.shape[0]  # a discrete action: its index
+    feats = lerobot_features(env.spec_streams, action_dim, cfg.rgb_storage, cfg.event_tensor)
     feats["t_ns"] = {"dtype": "int64", "shape": (1,), "names": None}
     return feats
 
@@ -118,7 +122,7 @@ class EpisodeRecorder:
 
         self.cfg, self.root = cfg, Path(root)
         self.env = env if env is not None else _make_env(cfg)
-        self.policy = make_policy(cfg.policy, self.env.action_space, cfg.noise)
+        self.policy = make_policy(cfg.policy, self.env.action_space, cfg.noise, env=self.env)
         self.features = dataset_features(cfg, self.env)
         self.task = self.env.env_id.split(":", 1)[1]
         self.joints = joint_layout(self.env.physics)
@@ -336,7 +340,7 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
     probe = _make_env(cfg)  # validates every env option before anything touches the disk
     from mmds.policies import make_policy
 
-    make_policy(cfg.policy, probe.action_space, cfg.noise)
+    make_policy(cfg.policy, probe.action_space, cfg.noise, env=probe)
     try:
         with dataset_writer(root, "mmds collect"):
             return _record(cfg, root, probe, t0, progress)

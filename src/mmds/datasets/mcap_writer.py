@@ -14,6 +14,7 @@ topic                                        type                            con
 ``/tf``                                      tf2_msgs/msg/TFMessage          world -> each camera
 ``/mmds/state``                              std_msgs/msg/Float32MultiArray  proprioception
 ``/mmds/physics``                            std_msgs/msg/Float64MultiArray  full physics state
+``/mmds/goal``                               std_msgs/msg/Float32MultiArray  nav: goal distance, bearing
 ``/mmds/action``                             std_msgs/msg/Float32MultiArray  action taken at the frame
 ``/mmds/reward``                             std_msgs/msg/Float32            reward that followed
 ===========================================  ==============================  ========================
@@ -276,6 +277,7 @@ class EpisodeMcapWriter:
             self._write("/joint_states", "sensor_msgs/msg/JointState", js, t_ns)
         arrays = [("/mmds/state", "std_msgs/msg/Float32MultiArray", obs.get("state"), "state"),
                   ("/mmds/physics", "std_msgs/msg/Float64MultiArray", phys, "physics"),
+                  ("/mmds/goal", "std_msgs/msg/Float32MultiArray", obs.get("goal"), "goal"),
                   ("/mmds/action", "std_msgs/msg/Float32MultiArray", action, "action")]
         for topic, typename, values, label in arrays:
             if values is not None:

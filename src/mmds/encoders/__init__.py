@@ -7,7 +7,8 @@ An exported encoder is a folder::
     model.safetensors   the weights
 
 :func:`load` returns the module (eval mode) mapping an observation dict ``{feature: (B, C, H, W)}``
-(normalised as the loader does) to ``(B, feature_dim)`` features, on CPU or GPU.
+(normalised as the loader does) to ``(B, feature_dim)`` features, on CPU or GPU. An encoder whose
+``uses_goal`` is true (``got``) also reads ``obs["observation.goal"]`` ``(B, 2)``.
 """
 
 from __future__ import annotations
@@ -47,8 +48,14 @@ def _dissected(streams, image_size, **kw):
     return DissectedEncoder(streams, image_size, **kw)
 
 
+def _got(streams, image_size, **kw):
+    from mmds.encoders.got import GoTEncoder
+
+    return GoTEncoder(streams, image_size, **kw)
+
+
 #: name -> builder(streams: {feature: channels}, image_size: (H, W), **kwargs) -> nn.Module with feature_dim
-REGISTRY = {"conv4": _conv4, "sagan": _sagan, "dissected": _dissected}
+REGISTRY = {"conv4": _conv4, "sagan": _sagan, "dissected": _dissected, "got": _got}
 
 
 def build(arch: str, streams: dict[str, int], image_size: tuple[int, int], **kwargs) -> nn.Module:

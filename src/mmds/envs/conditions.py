@@ -60,6 +60,7 @@ class Condition:
     depth: DepthSensor = field(default_factory=DepthSensor)
     event_noise_hz: float = 0.0  # extra background-activity events per pixel per second
     occlusion: float = 0.0  # masked fraction of one image stream's area per step (0 = off)
+    layouts: str = ""  # nav tasks: which layout set (train | test | a seed); "" = the task's own
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -100,7 +101,14 @@ def get_condition(spec: str | Condition, occlusion: float | None = None) -> Cond
         if not parts:
             raise MmdsError("empty condition: choose one of " + ", ".join(CONDITIONS))
         cond = Condition()
+        layouts = ""
         for part in parts:
+            if part.startswith("layouts="):  # nav: held-out layouts, measured like held-out lighting
+                layouts = part.split("=", 1)[1]
+                if not layouts:
+                    raise MmdsError("layouts= needs a value: layouts=train, layouts=test or layouts=SEED")
+                cond = replace(cond, name="+".join(parts), layouts=layouts)
+                continue
             if part not in CONDITIONS:
                 raise choose("condition", part, list(CONDITIONS), "combine with '+', e.g. midnight+occlusion")
             c = CONDITIONS[part]
@@ -111,6 +119,7 @@ def get_condition(spec: str | Condition, occlusion: float | None = None) -> Cond
                 depth=c.depth if c.depth != DepthSensor() else cond.depth,
                 event_noise_hz=max(c.event_noise_hz, cond.event_noise_hz),
                 occlusion=max(c.occlusion, cond.occlusion),
+                layouts=layouts,
             )
     if occlusion is not None:
         cond = replace(cond, occlusion=float(occlusion))

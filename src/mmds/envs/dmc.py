@@ -90,10 +90,8 @@ class DMCMultiModalEnv(gym.Env):
         event_subframes: bool = False,
         occlusion: float | None = None,
     ):
-        from dm_control import suite
-
         self.env_id = env_id
-        self.domain, self.task = parse_env_id(env_id)
+        self.domain, self.task = self._parse_id(env_id)
         if isinstance(modalities, str):
             modalities = [m for m in modalities.split(",") if m]
         for m in modalities:
@@ -118,13 +116,13 @@ class DMCMultiModalEnv(gym.Env):
         if self.action_repeat < 1:
             raise MmdsError(f"action_repeat must be >= 1, got {action_repeat}")
 
-        self._dmc = suite.load(self.domain, self.task, task_kwargs={"random": int(seed)})
+        self._dmc = self._load(int(seed))
         physics = self._dmc.physics
         model = physics.model
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.width)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.height)
         self.condition.lighting.apply_to_model(model)
-        cams = cameras if cameras is not None else [DEFAULT_CAMERA.get(self.domain, 0)]
+        cams = cameras if cameras is not None else [self._default_camera()]
         if isinstance(cams, str | int):
             cams = [c for c in str(cams).split(",") if c]
         self.camera_ids = _resolve_cameras(model, cams)
@@ -143,6 +141,29 @@ class DMCMultiModalEnv(gym.Env):
             aspec.minimum.astype(np.float32), aspec.maximum.astype(np.float32), dtype=np.float32
         )
         self._seed_all(int(seed))
+
+    # ---- hooks for other task families (mmds.envs.nav) ------------------------------------
+    @staticmethod
+    def _parse_id(env_id: str) -> tuple[str, str]:
+        return parse_env_id(env_id)
+
+    def _load(self, seed: int):
+        """The dm_control ``control.Environment`` of the task."""
+        from dm_control import suite
+
+        if self.condition.layouts:
+            raise MmdsError(f"condition {self.condition.name!r}: layouts= applies to nav: tasks only")
+        return suite.load(self.domain, self.task, task_kwargs={"random": seed})
+
+    def _default_camera(self):
+        return DEFAULT_CAMERA.get(self.domain, 0)
+
+    def _extra_observation(self, ts) -> dict[str, np.ndarray]:
+        """Streams beyond images, state and physics (none for dm_control suite tasks)."""
+        return {}
+
+    def _extra_streams(self) -> list[StreamSpec]:
+        return []
 
     @property
     def renderer(self) -> OnePassRenderer:
@@ -232,6 +253,7 @@ class DMCMultiModalEnv(gym.Env):
             streams.append(
                 StreamSpec("state", "state", (len(names),), "float32", "task units", {"kind": "none"}, None, names)
             )
+        streams += self._extra_streams()
         physics = self._dmc.physics
         streams.append(
             StreamSpec(
@@ -295,7 +317,7 @@ class DMCMultiModalEnv(gym.Env):
         return self._observe(ts, first=True)
 
     def step(self, action):
-        action = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
+        action = np.asarray(action, dtype=np.float64).reshape(self._dmc.action_spec().shape)
         reward, ts = 0.0, None
         for i in range(self.action_repeat):
             ts = self._dmc.step(action)
@@ -372,6 +394,7 @@ class DMCMultiModalEnv(gym.Env):
                     obs[stream_key("events", cam.name)] = tensor
         if "state" in mods:
             obs["state"] = np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in ts.observation.values()])
+        obs.update(self._extra_observation(ts))
         obs["physics"] = self._dmc.physics.get_state().copy()
         info = {"t_ns": t_now, "events": raw}
         if cond.occlusion > 0:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from mmds.errors import MmdsError, choose
 
 #: Action repeat per dm_control domain as in PlaNet / CURL / DrQ; other domains use 2 (DrQ-v2).
-ACTION_REPEAT = {"cartpole": 8, "reacher": 4, "cheetah": 4, "ball_in_cup": 4, "finger": 2, "walker": 2}
+ACTION_REPEAT = {"nav": 1, "cartpole": 8, "reacher": 4, "cheetah": 4, "ball_in_cup": 4, "finger": 2, "walker": 2}
 DEFAULT_ACTION_REPEAT = 2
 #: Default camera per domain (DrQ / dmc2gym use camera 0, quadruped camera 2).
 DEFAULT_CAMERA = {"quadruped": 2}

@@ -8,9 +8,16 @@ builds) and stacks the last ``frame_stack`` frames into encoder inputs ``{featur
 float32. Feature names are the dataset's (``observation.images.fixed``), so exported encoders apply.
 
 Encoder kinds (``--encoder``): a folder (an exported encoder: its streams, frame stack and
-normalisation), ``scratch`` (a fresh conv4, trained by the RL loss: the DrQ baseline), ``random``
+normalisation), ``scratch`` (a fresh conv4, trained by the RL loss: the DrQ baseline), ``got``
+(a fresh goal-guided transformer, GoT-SAC; ``fusion`` early / parallel / late), ``random``
 (a frozen untrained conv4), ``state`` (proprioception only: the upper bound) and ``blind``
 (constant features: A2C's blind agent).
+
+Navigation tasks (``nav:``) also observe the goal: the stored frame holds ``observation.goal``
+(distance, bearing) and the encoder input its latest value ``(B, 2)``. ``got`` reads it as its goal
+token; any other encoder is wrapped in :class:`GoalConcat`, which appends the scaled goal to the
+features (the usual goal conditioning of conv encoders). ``gray`` in the modalities renders RGB and
+turns it into luminance inside the encoder (GoT's G-D variants).
 """
 
 from __future__ import annotations
@@ -24,27 +31,64 @@ import torch
 
 from mmds.errors import MmdsError
 
-KINDS = ("scratch", "random", "state", "blind")
+KINDS = ("scratch", "got", "random", "state", "blind")
 BLIND_DIM = 50
+GOAL = "observation.goal"
+GOT_DEPTH_CLIP = 5.0  # m (Depth Matters §3.5)
+
+
+class GoalConcat(torch.nn.Module):
+    """``features = [encoder(obs), goal x (1/10 m, 1/pi)]``: an encoder without a goal input, conditioned
+    on the goal after encoding (``feature_dim`` + 2)."""
+
+    uses_goal = True
+
+    def __init__(self, inner: torch.nn.Module):
+        super().__init__()
+        from mmds.encoders.got import GOAL_SCALE
+
+        self.inner = inner
+        self.feature_dim = int(inner.feature_dim) + 2
+        self.register_buffer("scale", torch.tensor(GOAL_SCALE), persistent=False)
+
+    @property
+    def mmds_config(self) -> dict:
+        return self.inner.mmds_config
+
+    def forward(self, obs: dict) -> torch.Tensor:
+        return torch.cat([self.inner(obs), obs[GOAL].float() * self.scale], 1)
 
 
 @dataclass
 class Source:
     """The resolved ``--encoder``: which env streams to render and what to encode them with."""
 
-    kind: str  # path | scratch | random | state | blind
+    kind: str  # path | scratch | got | random | state | blind
     modalities: tuple[str, ...]  # env modalities (rgb, depth, events, state)
     cameras: tuple[str, ...]
-    size: int
+    size: int | tuple[int, int]  # side, or (height, width)
     frame_stack: int
     streams: dict[str, int]  # feature -> channels per frame (image kinds)
     normalisation: dict  # feature -> {"kind": rgb|depth|events, ...}
     encoder: torch.nn.Module | None = None
     path: str | None = None
 
+    goal: bool = False  # the task observes a goal (nav): it travels with the frames into the encoder
+
     @property
     def pixels(self) -> bool:
         return bool(self.streams)
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return (self.size, self.size) if isinstance(self.size, int) else (int(self.size[0]), int(self.size[1]))
+
+    def with_goal(self) -> Source:
+        """This source on a task with a goal: the encoder reads it (got) or gets it appended."""
+        self.goal = True
+        if self.encoder is not None and not getattr(self.encoder, "uses_goal", False):
+            self.encoder = GoalConcat(self.encoder)
+        return self
 
 
 def _norm_kind(feature: str) -> str:
@@ -65,8 +109,8 @@ def _camera(feature: str) -> str:
 SCRATCH_MODALITIES = ("rgb", "depth")  # of scratch / random when --modalities is not given
 
 
-def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...], size: int, frame_stack: int,
-            depth_clip: float, seed: int) -> Source:
+def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...], size, frame_stack: int,
+            depth_clip: float, seed: int, fusion: str = "early") -> Source:
     """``--encoder`` + the command's modalities -> a :class:`Source` (encoder built or loaded, on CPU).
 
     An exported encoder brings its own streams (``modalities`` empty: those; given: they must
@@ -77,9 +121,17 @@ def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...],
         return Source("state", ("state",), (), size, 1, {}, {})
     if encoder == "blind":
         return Source("blind", ("state",), (), size, 1, {}, {})
-    if encoder in ("scratch", "random"):
+    if encoder in ("scratch", "random", "got"):
         modalities = modalities or SCRATCH_MODALITIES
-        mods = tuple(m for m in modalities if m in ("rgb", "depth", "events")) or ("rgb",)
+        gray = "gray" in modalities
+        if gray and "rgb" in modalities:
+            raise MmdsError("--modalities: give rgb or gray, not both (gray is RGB turned into luminance)")
+        if gray and encoder != "got":
+            raise MmdsError("--modalities gray is a GoT variant (G-D): use --encoder got, or rgb")
+        mods = tuple("rgb" if m == "gray" else m for m in modalities if m in ("rgb", "gray", "depth", "events"))
+        mods = mods or ("rgb",)
+        if encoder == "got" and "events" in mods:
+            raise MmdsError("--encoder got patches RGB / gray and depth: drop events from --modalities")
         cams = cameras or ("fixed",)
         streams, norm = {}, {}
         for cam in cams:
@@ -89,7 +141,13 @@ def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...],
                 streams[f] = {"rgb": 3, "depth": 1, "events": 5}[m]
                 norm[f] = {"kind": m if m != "events" else "events"} | ({"clip": depth_clip} if m == "depth" else {})
         torch.manual_seed(seed)
-        enc = encoders.build("conv4", {f: c * frame_stack for f, c in streams.items()}, (size, size))
+        hw = (size, size) if isinstance(size, int) else tuple(size)
+        stacked = {f: c * frame_stack for f, c in streams.items()}
+        if encoder == "got":
+            gray_streams = [f for f in streams if gray and norm[f]["kind"] == "rgb"]
+            enc = encoders.build("got", stacked, hw, fusion=fusion, gray=gray_streams)
+        else:
+            enc = encoders.build("conv4", stacked, hw)
         return Source(encoder, mods, cams, size, frame_stack, streams, norm, enc)
     path = Path(encoder)
     if not path.is_dir():
@@ -104,13 +162,12 @@ def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...],
     mods = tuple(dict.fromkeys({"rgb": "rgb", "depth": "depth", "events": "events"}[n["kind"]] for n in norm.values()))
     cams = tuple(dict.fromkeys(_camera(f) for f in streams))
     h, w = cfg["image_size"]
-    if h != w:
-        raise MmdsError(f"{path}: {h}x{w} inputs; evaluation renders square images")
     asked = tuple(m for m in modalities if m != "state")
     if asked and set(asked) != set(mods):
         raise MmdsError(f"--modalities {','.join(modalities)} does not match the encoder's streams "
                         f"({', '.join(mods)}): leave --modalities out or pass {','.join(mods)}")
-    return Source("path", mods, cams, int(h), stack, streams, norm, enc, str(path.resolve()))
+    return Source("path", mods, cams, int(h) if h == w else (int(h), int(w)), stack, streams, norm, enc,
+                  str(path.resolve()))
 
 
 class ObservationPipe:
@@ -120,10 +177,16 @@ class ObservationPipe:
         self.source = source
         self.stack = source.frame_stack
         self.frames: dict[str, deque] = {f: deque(maxlen=self.stack) for f in source.streams}
+        if source.goal:
+            self.frames[GOAL] = deque(maxlen=self.stack)
 
     def frame(self, obs: dict) -> dict[str, np.ndarray]:
         """One stored frame per stream from an env observation."""
         out = {}
+        if self.source.goal:
+            if "goal" not in obs:
+                raise MmdsError("the environment gives no 'goal' observation (a nav: task has one)")
+            out[GOAL] = np.asarray(obs["goal"], np.float32)
         for f, n in self.source.normalisation.items():
             x = obs.get(_env_key(f))
             if x is None:
@@ -157,10 +220,14 @@ class ObservationPipe:
 
 
 def to_inputs(stacked: dict[str, np.ndarray | torch.Tensor], device) -> dict[str, torch.Tensor]:
-    """``{feature: (B, S, C, H, W)}`` stored frames -> encoder inputs ``(B, S*C, H, W)`` float32."""
+    """``{feature: (B, S, C, H, W)}`` stored frames -> encoder inputs ``(B, S*C, H, W)`` float32
+    (the goal ``(B, S, 2)`` -> its latest ``(B, 2)``)."""
     out = {}
     for f, x in stacked.items():
         t = torch.as_tensor(x).to(device, non_blocking=True)
+        if f == GOAL:  # (B, S, 2): the latest goal
+            out[f] = (t[:, -1] if t.dim() == 3 else t).float()
+            continue
         t = t.float().div_(255.0) if t.dtype == torch.uint8 else t.float()
         out[f] = t.reshape(t.shape[0], -1, *t.shape[-2:])
     return out

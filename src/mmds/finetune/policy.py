@@ -20,7 +20,7 @@ from mmds.policies import POLICY_FORMAT
 
 
 def export_policy(run, path: Path) -> Path:
-    """Write ``run``'s agent (a :class:`mmds.finetune.runner._Run`) to ``path``; policy.json last."""
+    """Write ``run``'s agent (a :class:`mmds.finetune.seed_run.SeedRun`) to ``path``; policy.json last."""
     from safetensors.torch import save_file
 
     from mmds import encoders
@@ -34,7 +34,7 @@ def export_policy(run, path: Path) -> Path:
         tensors["log_std"] = agent.log_std.detach().cpu().contiguous()
     save_file(tensors, str(path / "actor.safetensors"))
     if src.encoder is not None:
-        enc = src.encoder
+        enc = getattr(src.encoder, "inner", src.encoder)  # GoalConcat: the encoder itself (re-wrapped on load)
         if not hasattr(enc, "mmds_config") or "frame_stack" not in enc.mmds_config:
             extra = {"frame_stack": src.frame_stack, "normalisation": src.normalisation, "method": src.kind}
         else:
@@ -43,7 +43,9 @@ def export_policy(run, path: Path) -> Path:
         encoders.export(enc, path / "encoder", **extra)
     write_json_atomic(path / "policy.json", {
         "format": POLICY_FORMAT, "class": "mmds.finetune.policy:AgentPolicy", "algo": run.cfg.algo,
-        "kind": src.kind, "modalities": list(src.modalities), "cameras": list(src.cameras), "size": src.size,
+        "kind": src.kind, "modalities": list(src.modalities), "cameras": list(src.cameras),
+        "size": src.size if isinstance(src.size, int) else list(src.size), "goal": bool(src.goal),
+        "discrete": int(getattr(run, "discrete", 0)),
         "frame_stack": src.frame_stack, "streams": src.streams, "normalisation": src.normalisation,
         "feature_dim": run.feat.dim if src.kind != "state" else run.state_dim, "action_dim": run.action_dim,
         "env": run.cfg.env, "action_repeat": run.action_repeat, "agent": dataclasses.asdict(run.acfg),
@@ -58,9 +60,14 @@ class AgentPolicy:
         from mmds.finetune.observe import ObservationPipe, Source
 
         self.cfg, self.actor, self.encoder = cfg, actor, encoder
-        self.low, self.high = action_space.low, action_space.high
-        self.source = Source(cfg["kind"], tuple(cfg["modalities"]), tuple(cfg["cameras"]), cfg["size"],
+        self.low, self.high = getattr(action_space, "low", None), getattr(action_space, "high", None)
+        size = cfg["size"] if isinstance(cfg["size"], int) else tuple(cfg["size"])
+        self.source = Source(cfg["kind"], tuple(cfg["modalities"]), tuple(cfg["cameras"]), size,
                              cfg["frame_stack"], cfg["streams"], cfg["normalisation"], encoder)
+        if cfg.get("goal") and encoder is not None:
+            self.source.with_goal()
+            self.encoder = self.source.encoder
+        self.discrete = int(cfg.get("discrete", 0))
         self.pipe = ObservationPipe(self.source)
         self._fresh = True
 
@@ -73,7 +80,9 @@ class AgentPolicy:
         from mmds.finetune.sac import Actor, SACConfig
 
         _check_config(config, path)
-        if int(np.prod(action_space.shape)) != config["action_dim"]:
+        n_actions = int(getattr(action_space, "n", 0) or 0)
+        if n_actions != int(config.get("discrete", 0)) or (
+                not n_actions and int(np.prod(action_space.shape)) != config["action_dim"]):
             raise MmdsError(f"{path}: a policy for {config['action_dim']}-d actions ({config['env']}), this task has "
                             f"{int(np.prod(action_space.shape))}")
         encoder = encoders.load(path / "encoder") if (path / "encoder" / "encoder.json").is_file() else None
@@ -82,7 +91,8 @@ class AgentPolicy:
             actor = Actor(config["feature_dim"], config["action_dim"], SACConfig(**config["agent"]))
             actor.load_state_dict(tensors)
         else:
-            ppo = PPO(config["feature_dim"], config["action_dim"], PPOConfig(**config["agent"]))
+            ppo = PPO(config["feature_dim"], config["action_dim"], PPOConfig(**config["agent"]),
+                      discrete=int(config.get("discrete", 0)))
             ppo.log_std.data.copy_(tensors.pop("log_std"))
             torch.nn.ModuleDict({"pi": ppo.pi}).load_state_dict(tensors)
             actor = ppo.pi
@@ -114,6 +124,8 @@ class AgentPolicy:
             a = self.actor(h, deterministic=True)[0][0].numpy()
         else:
             a = self.actor(h)[0].numpy()
+            if self.discrete:  # the most probable index
+                return np.array([int(a.argmax())], np.float32)
         a = np.clip(a, -1, 1)
         return (self.low + (a + 1) * 0.5 * (self.high - self.low)).astype(np.float32)
 
@@ -130,9 +142,15 @@ def _check_config(config: dict, path: Path) -> None:
 
     if config.get("algo") not in ("sac", "ppo"):
         raise bad(f"algo {str(config.get('algo'))[:20]!r} is not sac or ppo")
-    for key, hi in (("action_dim", 256), ("feature_dim", MAX_WIDTH), ("size", MAX_SIDE), ("frame_stack", 16)):
+    for key, hi in (("action_dim", 256), ("feature_dim", MAX_WIDTH), ("frame_stack", 16)):
         if type(config.get(key)) is not int or not 1 <= config[key] <= hi:
             raise bad(f"{key} must be an integer from 1 to {hi}")
+    size = config.get("size")
+    sides = size if isinstance(size, list) and len(size) == 2 else [size]
+    if not all(type(v) is int and 1 <= v <= MAX_SIDE for v in sides):
+        raise bad(f"size must be an integer or [height, width] from 1 to {MAX_SIDE}")
+    if type(config.get("discrete", 0)) is not int or not 0 <= config.get("discrete", 0) <= 64:
+        raise bad("discrete must be an integer from 0 to 64")
     agent = config.get("agent")
     fields = {f.name for f in dataclasses.fields(SACConfig if config["algo"] == "sac" else PPOConfig)}
     if not isinstance(agent, dict) or set(agent) - fields:

@@ -1,6 +1,8 @@
 """Proximal policy optimisation (Schulman et al. 2017), clipped, with GAE, on encoder features.
 
-A2C's downstream algorithm. Gaussian policy (state-independent log std) and value function, each
+A2C's downstream algorithm. Gaussian policy (state-independent log std) — or, for a discrete action
+space (nav ``actions=discrete``: forward / left / right, A2C's RoboTHOR protocol), a categorical
+policy over ``discrete`` logits, actions stored as their index — and value function, each
 with a ``Linear(F, 50) -> LayerNorm -> tanh`` trunk (as in :mod:`mmds.finetune.sac`). Rollouts of
 ``rollout_steps`` from ``num_envs`` environments; actions clipped to [-1, 1] in the environment,
 log-probabilities of the unclipped sample. With an ``encoder`` (finetune), the value loss trains it
@@ -71,10 +73,11 @@ class RewardScaler(nn.Module):
 
 
 class PPO(nn.Module):
-    def __init__(self, feature_dim: int, action_dim: int, cfg: PPOConfig, encoder: nn.Module | None = None):
+    def __init__(self, feature_dim: int, action_dim: int, cfg: PPOConfig, encoder: nn.Module | None = None,
+                 discrete: int = 0):
         super().__init__()
-        self.cfg, self.encoder = cfg, encoder
-        self.pi, self.v = _head(feature_dim, cfg, action_dim), _head(feature_dim, cfg, 1)
+        self.cfg, self.encoder, self.discrete = cfg, encoder, int(discrete)
+        self.pi, self.v = _head(feature_dim, cfg, self.discrete or action_dim), _head(feature_dim, cfg, 1)
         nn.init.orthogonal_(self.pi[-1].weight, 0.01)
         nn.init.zeros_(self.pi[-1].bias)
         self.log_std = nn.Parameter(torch.full((action_dim,), cfg.init_log_std))
@@ -86,16 +89,31 @@ class PPO(nn.Module):
     def features(self, obs) -> torch.Tensor:
         return obs if self.encoder is None else self.encoder(obs)
 
-    def dist(self, h: torch.Tensor) -> torch.distributions.Normal:
+    def dist(self, h: torch.Tensor) -> torch.distributions.Distribution:
+        if self.discrete:
+            return torch.distributions.Categorical(logits=self.pi(h))
         return torch.distributions.Normal(self.pi(h), self.log_std.exp().expand(h.shape[0], -1))
+
+    def log_prob(self, d: torch.distributions.Distribution, a: torch.Tensor) -> torch.Tensor:
+        """log π(a) (B,): summed over action dims, or of the index (a (B, 1)) for a categorical policy."""
+        return d.log_prob(a[:, 0].long()) if self.discrete else d.log_prob(a).sum(-1)
+
+    def entropy(self, d: torch.distributions.Distribution) -> torch.Tensor:
+        return d.entropy() if self.discrete else d.entropy().sum(-1)
 
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False, gen: torch.Generator | None = None):
-        """(action (B, A) unclipped, log π (B,), value (B,))."""
+        """(action (B, A) unclipped — (B, 1) indices for a categorical policy —, log π (B,), value (B,))."""
         h = self.features(obs)
         d = self.dist(h)
-        a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
-        return a, d.log_prob(a).sum(-1), self.v(h).squeeze(-1)
+        if self.discrete:
+            if deterministic:
+                a = d.probs.argmax(-1, keepdim=True).float()
+            else:
+                a = torch.multinomial(d.probs, 1, generator=gen).float()
+        else:
+            a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
+        return a, self.log_prob(d, a), self.v(h).squeeze(-1)
 
     @torch.no_grad()
     def value(self, obs) -> torch.Tensor:
@@ -129,11 +147,11 @@ class PPO(nn.Module):
                 ob = obs[i] if isinstance(obs, torch.Tensor) else {k: v[i] for k, v in obs.items()}
                 h = self.features(ob)
                 d = self.dist(h.detach())  # the policy never trains the encoder
-                logp = d.log_prob(action[i]).sum(-1)
+                logp = self.log_prob(d, action[i])
                 ratio = (logp - logp_old[i]).exp()
                 pg = -torch.min(ratio * adv[i], ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv[i]).mean()
                 v_loss = (self.v(h).squeeze(-1) - returns[i]).pow(2).mean()
-                ent = d.entropy().sum(-1).mean()
+                ent = self.entropy(d).mean()
                 loss = pg + cfg.value_coef * v_loss - cfg.entropy_coef * ent
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()

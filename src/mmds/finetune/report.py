@@ -6,7 +6,9 @@ Per run and evaluation condition: the final return of every seed (the last evalu
 2021, rliable): seeds are resampled with replacement within each task (stratum), the IQM is
 recomputed per resample, and the 2.5 / 97.5 percentiles are the interval. Writes
 ``report.json``, ``report.csv``, ``report.md`` and ``curves.png`` (all runs' learning curves, one
-panel per condition).
+panel per condition). Navigation runs (``nav:``) also get, per run and condition, the success rate,
+SPL and collisions per episode of the last evaluation (mean ± std over seeds and IQM with the same
+interval) beside the return, and ``curves_success_rate.png`` / ``curves_spl_mean.png``.
 """
 
 from __future__ import annotations
@@ -48,9 +50,36 @@ def _run_scores(run: Path) -> tuple[dict, dict[str, list[float]]]:
     return s, scores
 
 
+#: evaluation-row keys of nav runs reported beside the return (name in the table)
+NAV_COLUMNS = {"success_rate": "success", "spl_mean": "SPL", "collisions_mean": "collisions"}
+
+
+def _nav_scores(run: Path) -> dict[str, dict[str, list[float]]]:
+    """condition -> metric -> the last evaluation's value per seed (nav runs; {} otherwise)."""
+    from mmds.finetune.records import read_jsonl
+
+    out: dict[str, dict[str, list[float]]] = {}
+    for d in sorted(run.glob("seed_*")):
+        last: dict[str, dict] = {}
+        for r in read_jsonl(d / "metrics.jsonl"):
+            last[r["condition"]] = r
+        for cond, r in last.items():
+            for k in NAV_COLUMNS:
+                if k in r:
+                    out.setdefault(cond, {}).setdefault(k, []).append(float(r[k]))
+    return out
+
+
+def _stats(vals: list[float], reps: int, seed: int, prefix: str) -> dict:
+    x = np.array(vals, np.float64)
+    lo, hi = stratified_bootstrap_ci([x], reps=reps, seed=seed) if len(x) else (np.nan, np.nan)
+    return {f"{prefix}mean": float(x.mean()) if len(x) else None, f"{prefix}std": float(x.std()) if len(x) else None,
+            f"{prefix}iqm": iqm(x) if len(x) else None, f"{prefix}iqm_ci_low": lo, f"{prefix}iqm_ci_high": hi}
+
+
 def report(runs: list[str | Path], out: str | Path, reps: int = 2000, seed: int = 0) -> dict:
     from mmds.datasets.layout import write_json_atomic
-    from mmds.finetune.runner import plot_curves
+    from mmds.finetune.records import plot_curves
 
     if not runs:
         raise MmdsError("give at least one run folder (the --out of `mmds eval`)")
@@ -59,33 +88,51 @@ def report(runs: list[str | Path], out: str | Path, reps: int = 2000, seed: int 
         if not p.is_dir():
             raise MmdsError(f"{p}: no such run folder")
     out = Path(out)
-    rows, labels = [], []
+    rows, labels, nav = [], [], False
     for p in paths:
         s, scores = _run_scores(p)
         labels.append(s.get("label") or p.name)
+        extra = _nav_scores(p)
         for cond, vals in scores.items():
-            x = np.array(vals)
-            lo, hi = stratified_bootstrap_ci([x], reps=reps, seed=seed) if len(x) else (np.nan, np.nan)
-            rows.append({"run": labels[-1], "path": str(p.resolve()), "env": s["env"], "condition": cond,
-                         "seeds": len(x), "mean": float(x.mean()) if len(x) else None,
-                         "std": float(x.std()) if len(x) else None, "iqm": iqm(x) if len(x) else None,
-                         "iqm_ci_low": lo, "iqm_ci_high": hi, "frames": s["frames"], "scores": vals})
+            row = {"run": labels[-1], "path": str(p.resolve()), "env": s["env"], "condition": cond,
+                   "seeds": len(vals), **_stats(vals, reps, seed, ""), "frames": s["frames"], "scores": vals}
+            for k in NAV_COLUMNS:
+                if k in extra.get(cond, {}):
+                    nav = True
+                    row |= _stats(extra[cond][k], reps, seed, f"{k}_") | {f"{k}_scores": extra[cond][k]}
+            rows.append(row)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "report.json", {"rows": rows, "bootstrap_reps": reps, "ci": 0.95})
     import csv
 
     with open(out / "report.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=[k for k in rows[0] if k not in ("scores", "path")], extrasaction="ignore")
+        keys = list(dict.fromkeys(k for r in rows for k in r if k != "path" and not k.endswith("scores")))
+        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
     (out / "report.md").write_text(markdown_table(rows))
     plot_curves(paths, out / "curves.png", labels=labels)
+    figures = [str((out / "curves.png").resolve())]
+    if nav:
+        for k in ("success_rate", "spl_mean"):
+            plot_curves(paths, out / f"curves_{k}.png", labels=labels, metric=k)
+            figures.append(str((out / f"curves_{k}.png").resolve()))
     return {"rows": rows, "out": str(out.resolve()), "table": str((out / "report.md").resolve()),
-            "figure": str((out / "curves.png").resolve())}
+            "figure": figures[0], "figures": figures}
 
 
 def markdown_table(rows: list[dict]) -> str:
-    head = "| run | condition | seeds | return mean ± std | IQM [95% CI] |\n|---|---|---|---|---|\n"
-    body = "".join(f"| {r['run']} | {r['condition']} | {r['seeds']} | {r['mean']:.1f} ± {r['std']:.1f} | "
-                   f"{r['iqm']:.1f} [{r['iqm_ci_low']:.1f}, {r['iqm_ci_high']:.1f}] |\n" for r in rows)
+    nav = [k for k in NAV_COLUMNS if any(f"{k}_mean" in r for r in rows)]
+    head = "| run | condition | seeds | return mean ± std | IQM [95% CI] |" + "".join(
+        f" {NAV_COLUMNS[k]} mean ± std | {NAV_COLUMNS[k]} IQM [95% CI] |" for k in nav)
+    head += "\n|" + "---|" * (5 + 2 * len(nav)) + "\n"
+
+    def cells(r: dict, p: str, fmt: str) -> str:
+        if r.get(f"{p}mean") is None:
+            return " – | – |"
+        return (f" {r[f'{p}mean']:{fmt}} ± {r[f'{p}std']:{fmt}} | {r[f'{p}iqm']:{fmt}} "
+                f"[{r[f'{p}iqm_ci_low']:{fmt}}, {r[f'{p}iqm_ci_high']:{fmt}}] |")
+
+    body = "".join(f"| {r['run']} | {r['condition']} | {r['seeds']} |" + cells(r, "", ".1f")
+                   + "".join(cells(r, f"{k}_", ".2f") for k in nav) + "\n" for r in rows)
     return head + body

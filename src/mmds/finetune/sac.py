@@ -51,6 +51,7 @@ class SACConfig:
     shift_pad: int = 4
     replay_size: int = 100_000
     seed_steps: int = 1000  # agent steps of uniform random actions before learning
+    grad_clip: float = 0.0  # max gradient norm of actor and critic (+ encoder); 0: off (GoT-SAC: 1.0)
     precision: str = "auto"  # auto (bf16 autocast where the hardware has it natively), bf16 or fp32
 
 
@@ -163,6 +164,7 @@ class SAC(nn.Module):
         critic_params = list(self.critic.parameters()) + (list(encoder.parameters()) if encoder is not None else [])
         self.actor_opt = adam(self.actor.parameters(), lr=cfg.lr)
         self.critic_opt = adam(critic_params, lr=cfg.lr)
+        self.critic_params = critic_params
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, betas=(0.5, 0.999))
         self.updates = 0
 
@@ -183,7 +185,7 @@ class SAC(nn.Module):
             return obs
         bf16 = self.bf16 and len(next(iter(obs.values()))) >= BF16_MIN_BATCH
         dtype = torch.bfloat16 if bf16 else torch.float32  # one pass: cast and channels-last together
-        obs = {k: v.to(dtype, memory_format=torch.channels_last) for k, v in obs.items()}
+        obs = {k: v.to(dtype, memory_format=torch.channels_last) if v.dim() == 4 else v for k, v in obs.items()}
         with torch.autocast(self.log_alpha.device.type, dtype=torch.bfloat16, enabled=bf16):
             return self.encoder(obs).float()
 
@@ -193,7 +195,7 @@ class SAC(nn.Module):
 
     def update(self, obs, action, reward, discount, next_obs, gen: torch.Generator | None = None) -> dict:
         cfg = self.cfg
-        if self.encoder is not None:  # DrQ: independent random shifts of o_t and o_t+1
+        if self.encoder is not None and cfg.shift_pad > 0:  # DrQ: independent random shifts of o_t and o_t+1
             obs, next_obs = random_shift(obs, cfg.shift_pad, gen), random_shift(next_obs, cfg.shift_pad, gen)
         alpha = self.log_alpha.exp().detach()
         h = self.features(obs)
@@ -206,6 +208,8 @@ class SAC(nn.Module):
         critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(self.critic_params, cfg.grad_clip)
         self.critic_opt.step()
         m = {"critic_loss": critic_loss.item(), "q": q1.mean().item()}
         if self.updates % cfg.actor_update_every == 0:
@@ -215,6 +219,8 @@ class SAC(nn.Module):
             actor_loss = (alpha * logp - torch.min(q1_pi, q2_pi)).mean()
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.grad_clip)
             self.actor_opt.step()
             alpha_loss = -(self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
             self.alpha_opt.zero_grad(set_to_none=True)

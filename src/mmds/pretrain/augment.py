@@ -11,8 +11,9 @@ import torch.nn.functional as F
 
 def random_shift(obs: dict[str, torch.Tensor], pad: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
     """DrQ's random shift: replicate-pad by ``pad`` pixels, crop back at a random offset per sample
-    (the same offset for every stream). Implemented with ``grid_sample`` at integer offsets."""
-    x0 = next(iter(obs.values()))
+    (the same offset for every stream; non-image entries such as a goal pass through). Implemented with
+    ``grid_sample`` at integer offsets."""
+    x0 = next(v for v in obs.values() if v.dim() == 4)
     B, _, H, W = x0.shape
     shift = torch.randint(0, 2 * pad + 1, (B, 2), generator=gen).to(x0.device, torch.float32) - pad
     theta = torch.zeros(B, 2, 3, device=x0.device)
@@ -21,7 +22,7 @@ def random_shift(obs: dict[str, torch.Tensor], pad: int, gen: torch.Generator) -
     theta[:, 1, 2] = 2 * shift[:, 1] / H
     grid = F.affine_grid(theta, (B, 1, H, W), align_corners=False)
     return {k: F.grid_sample(x, grid, mode="nearest", padding_mode="border", align_corners=False)
-            for k, x in obs.items()}
+            if x.dim() == 4 else x for k, x in obs.items()}
 
 
 @torch.no_grad()

@@ -1,0 +1,291 @@
+"""One seed of ``mmds eval``: its environments, observation features, agent, logs and checkpoints
+(:class:`SeedRun`, shared by the SAC and PPO loops)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mmds.checkpoint import load_checkpoint, save_checkpoint
+from mmds.device import resolve_device
+from mmds.finetune.config import EVAL_SEED_OFFSET, EvalConfig, agent_config
+from mmds.finetune.observe import (
+    BLIND_DIM,
+    GOAL,
+    GOT_DEPTH_CLIP,
+    SCRATCH_MODALITIES,
+    ObservationPipe,
+    Source,
+    resolve,
+    to_inputs,
+)
+from mmds.finetune.records import count_lines, plot_curves, read_jsonl, truncate_lines, write_csv
+
+
+class Features:
+    """How observations become what the agent and the replay buffer hold."""
+
+    def __init__(self, source: Source, finetune: bool, device):
+        self.source, self.finetune, self.device = source, finetune, device
+        self.pipe = ObservationPipe(source)
+        enc = source.encoder
+        if enc is not None:
+            enc.to(device)
+            if not finetune:
+                enc.eval().requires_grad_(False)
+        self.encoder = enc
+
+    @property
+    def keys(self) -> list[str]:
+        """The encoder inputs a stored frame holds (image streams, and the goal on nav tasks)."""
+        return [*self.source.streams, *([GOAL] if self.source.goal else [])]
+
+    @property
+    def dim(self) -> int:
+        if self.source.kind == "blind":
+            return BLIND_DIM
+        return int(self.encoder.feature_dim) if self.encoder is not None else -1
+
+    def columns(self, state_dim: int) -> tuple[dict, int]:
+        """Replay columns and frame stack."""
+        if self.finetune:
+            cols = {}
+            for f, c in self.source.streams.items():
+                dt = np.uint8 if self.source.normalisation[f]["kind"] == "rgb" else np.float16
+                cols[f] = ((c, *self.source.hw), dt)
+            if self.source.goal:
+                cols[GOAL] = ((2,), np.float32)
+            return cols, self.source.frame_stack
+        dim = state_dim if self.source.kind == "state" else self.dim
+        return {"h": ((dim,), np.float32)}, 1
+
+    def observe(self, obs: dict, first: bool) -> dict[str, np.ndarray]:
+        """Advance the frame stack with ``obs``; the row the replay buffer stores for it."""
+        kind = self.source.kind
+        if kind == "state":
+            return {"h": np.asarray(obs["state"], np.float32)}
+        if kind == "blind":
+            return {"h": np.zeros(BLIND_DIM, np.float32)}
+        fr = self.pipe.reset(obs) if first else self.pipe.push(obs)
+        if self.finetune:
+            return fr
+        with torch.no_grad():
+            h = self.encoder(to_inputs({k: v[None] for k, v in self.pipe.current().items()}, self.device))
+        return {"h": h[0].float().cpu().numpy()}
+
+    def agent_input(self, row: dict[str, np.ndarray]):
+        """The current observation as the agent's input (batch of 1)."""
+        if self.finetune:
+            return to_inputs({k: v[None] for k, v in self.pipe.current().items()}, self.device)
+        return torch.from_numpy(row["h"][None]).to(self.device)
+
+    def batch_input(self, batch: dict, prefix: str):
+        if self.finetune:
+            return to_inputs({f: batch[f"{prefix}.{f}"] for f in self.keys}, self.device)
+        return torch.from_numpy(batch[f"{prefix}.h"]).to(self.device)
+
+
+def make_eval_env(cfg: EvalConfig, source: Source, condition: str, seed: int):
+    from mmds.envs import make_env
+
+    mods = tuple(dict.fromkeys((*source.modalities, "state")))
+    bins = [int(n["bins"]) for n in source.normalisation.values() if n.get("kind") == "events" and "bins" in n]
+    return make_env(cfg.env, modalities=mods, cameras=list(source.cameras) or None, size=source.hw,
+                    condition=condition, seed=seed, action_repeat=cfg.action_repeat, profile=cfg.profile,
+                    event_bins=bins[0] if bins else 5,  # the voxel grid the encoder was trained on
+                    env_options=dict(cfg.env_options))
+
+
+#: info keys of nav tasks logged per episode (evaluation means, training rows)
+NAV_METRICS = ("success", "spl", "collisions", "path_length")
+
+
+def episode_metrics(infos: list[dict]) -> dict:
+    """Means (and success rate) over episodes' final infos that carry nav metrics; {} otherwise."""
+    infos = [i for i in infos if "success" in i]
+    if not infos:
+        return {}
+    out = {}
+    for k in NAV_METRICS:
+        v = np.array([float(i[k]) for i in infos])
+        name = "success_rate" if k == "success" else f"{k}_mean"
+        out[name], out[name.replace("_rate", "").replace("_mean", "") + "_std"] = float(v.mean()), float(v.std())
+    return out
+
+
+class SeedRun:
+    """State shared by the SAC and PPO loops of one seed: envs, features, agent, logs, checkpoints."""
+
+    def __init__(self, cfg: EvalConfig, seed: int, folder: Path, progress):
+        self.cfg, self.seed, self.folder, self.progress = cfg, seed, folder, progress
+        self.device = resolve_device(cfg.device)
+        source = resolve(cfg.encoder, cfg.modalities, cfg.cameras, cfg.size, cfg.frame_stack,
+                         depth_clip=self._depth_clip(cfg, seed), seed=seed, fusion=cfg.fusion)
+        self.finetune = cfg.encoder in ("scratch", "got") or (cfg.mode == "finetune" and source.kind == "path")
+        self.eval_envs = {c: make_eval_env(cfg, source, c, seed + EVAL_SEED_OFFSET) for c in cfg.eval_conditions}
+        probe = next(iter(self.eval_envs.values()))
+        self.action_space = probe.action_space
+        self.discrete = int(getattr(self.action_space, "n", 0) or 0)  # nav actions=discrete: PPO, categorical
+        if self.discrete and cfg.algo == "sac":
+            from mmds.errors import MmdsError
+
+            raise MmdsError("SAC needs continuous actions: use --algo ppo for actions=discrete, or drop it")
+        self.action_dim = 1 if self.discrete else int(np.prod(self.action_space.shape))
+        self.aux = self.aux_opt = None
+        if cfg.aux:  # the method's own module is the agent's encoder: both losses train one set of weights
+            from mmds.finetune.joint import aux_optimizer, build_aux
+
+            torch.manual_seed(seed)
+            self.aux = build_aux(cfg.aux, source, self.action_dim, cfg.aux_options, seed, self.device)
+            source.encoder = self.aux.export_encoder()
+            self.aux_opt = aux_optimizer(self.aux, cfg.aux_weight)
+        if "goal" in probe.observation_space.spaces and source.pixels:
+            source.with_goal()  # nav: the goal reaches the agent (GoT's goal token, or appended features)
+        self.feat = Features(source, self.finetune, self.device)
+        self.source = source
+        self.state_dim = int(probe.observation_space["state"].shape[0])
+        self.action_repeat = probe.action_repeat
+        self.acfg = agent_config(cfg)
+        self.rng = np.random.default_rng(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        dim = self.state_dim if source.kind == "state" else self.feat.dim
+        self.agent = self._agent(dim)
+        self.frame, self.episode = 0, 0
+        self.next_eval = 0
+        self.t0 = time.perf_counter()
+        folder.mkdir(parents=True, exist_ok=True)
+        self.ckpt = folder / "checkpoint.pt"
+
+    @staticmethod
+    def _depth_clip(cfg: EvalConfig, seed: int) -> float:
+        if "depth" not in (cfg.modalities or SCRATCH_MODALITIES) or cfg.encoder not in ("scratch", "random", "got"):
+            return 1.0
+        if cfg.family == "nav":
+            return GOT_DEPTH_CLIP  # Depth Matters §3.5: depth clipped at 5 m, then scaled to [0, 1]
+        from mmds.envs import make_env
+
+        env = make_env(cfg.env, modalities=("state",), seed=seed)
+        clip = env.depth_max
+        env.close()
+        return clip
+
+    def _agent(self, dim: int):
+        enc = self.feat.encoder if self.finetune else None
+        if self.cfg.algo == "sac":
+            from mmds.finetune.sac import SAC
+
+            return SAC(dim, self.action_dim, self.acfg, enc).to(self.device)
+        from mmds.finetune.ppo import PPO
+
+        return PPO(dim, self.action_dim, self.acfg, enc, discrete=self.discrete).to(self.device)
+
+    def env_action(self, a: np.ndarray) -> np.ndarray:
+        """[-1, 1] -> the action bounds (a discrete agent's action is already its index)."""
+        if self.discrete:
+            return np.array([int(np.clip(np.rint(np.asarray(a).reshape(-1)[0]), 0, self.discrete - 1))])
+        lo, hi = self.action_space.low, self.action_space.high
+        return (lo + (np.clip(a, -1, 1) + 1) * 0.5 * (hi - lo)).astype(np.float32)
+
+    def aux_update(self, b: dict) -> float:
+        """One step of the pretraining method's loss on the replay batch (un-augmented: the method
+        augments as it did in pretraining); it trains the encoder and the method's heads only."""
+        batch = {"obs": self.feat.batch_input(b, "obs"), "next_obs": self.feat.batch_input(b, "next"),
+                 "action": torch.from_numpy(b["action"]).to(self.device),
+                 "reward": torch.from_numpy(b["reward"]).to(self.device)}
+        from mmds.finetune.joint import aux_step
+
+        return aux_step(self.aux, self.aux_opt, batch, self.gen, bf16=bool(getattr(self.agent, "bf16", False)))
+
+    # ---- evaluation -----------------------------------------------------------------------
+    def evaluate(self, label: int) -> None:
+        """Deterministic episodes on every evaluation condition, logged at frame ``label`` (the
+        scheduled frame: seeds whose episodes end at different frames stay comparable)."""
+        for cond, env in self.eval_envs.items():
+            feat = Features(self.source, self.finetune, self.device)  # its own frame stack
+            feat.encoder = self.feat.encoder
+            returns, finals = [], []
+            if feat.encoder is not None:
+                feat.encoder.eval()  # greedy rollouts: no training-time input noise (GoT)
+            for j in range(self.cfg.eval_episodes):
+                obs, _ = env.reset(seed=self.seed * 1000 + EVAL_SEED_OFFSET + j)
+                row, ret, done, info = feat.observe(obs, True), 0.0, False, {}
+                while not done:
+                    a = self.agent.act(feat.agent_input(row), deterministic=True)[0].cpu().numpy()
+                    obs, r, term, trunc, info = env.step(self.env_action(a))
+                    ret += r
+                    done = term or trunc
+                    if not done:
+                        row = feat.observe(obs, False)
+                returns.append(ret)
+                finals.append(info)
+            if feat.encoder is not None and self.finetune:
+                feat.encoder.train()
+            self.log("metrics.jsonl", {"frame": label, "frame_actual": self.frame, "condition": cond,
+                                       "return_mean": float(np.mean(returns)),
+                                       "return_std": float(np.std(returns)), "episodes": len(returns),
+                                       **episode_metrics(finals), "time": round(time.perf_counter() - self.t0, 2)})
+
+    def maybe_evaluate(self) -> None:
+        while self.frame >= self.next_eval and self.next_eval < self.cfg.frames:
+            self.evaluate(self.next_eval)
+            self.next_eval += self.cfg.eval_every
+
+    def final_evaluate(self) -> None:
+        self.maybe_evaluate()
+        rows = read_jsonl(self.folder / "metrics.jsonl")
+        if not rows or rows[-1]["frame"] != self.cfg.frames:  # not already done before an interruption
+            self.evaluate(self.cfg.frames)
+
+    def log(self, name: str, row: dict) -> None:
+        with open(self.folder / name, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+
+    # ---- checkpoints ----------------------------------------------------------------------
+    def save(self, extra: dict) -> None:
+        lines = {n: count_lines(self.folder / n) for n in ("metrics.jsonl", "train.jsonl")}
+        state = {"agent": self.agent.state_dict(), "optim": self.agent.optim_state(), "frame": self.frame,
+                 "episode": self.episode, "next_eval": self.next_eval, "rng": self.rng.bit_generator.state,
+                 "gen": self.gen.get_state(), "torch_rng": torch.get_rng_state(), "lines": lines, **extra}
+        save_checkpoint(state, self.ckpt)
+
+    def load(self) -> dict:
+        ck = load_checkpoint(self.ckpt, self.device)
+        self.agent.load_state_dict(ck["agent"])
+        self.agent.load_optim_state(ck["optim"])
+        self.frame, self.episode, self.next_eval = ck["frame"], ck["episode"], ck["next_eval"]
+        self.rng.bit_generator.state = ck["rng"]
+        self.gen.set_state(ck["gen"])
+        torch.set_rng_state(ck["torch_rng"])
+        for name, n in ck["lines"].items():  # rows written after the checkpoint are redone
+            truncate_lines(self.folder / name, n)
+        return ck
+
+    # ---- outputs --------------------------------------------------------------------------
+    def finish(self) -> dict:
+        from safetensors.torch import save_file
+
+        from mmds.datasets.layout import write_json_atomic
+        from mmds.finetune.policy import export_policy
+
+        export_policy(self, self.folder / "policy")
+        critic = self.agent.critic if self.cfg.algo == "sac" else self.agent.v
+        save_file({k: v.detach().cpu().contiguous() for k, v in critic.state_dict().items()},
+                  str(self.folder / "critic.safetensors"))
+        rows = read_jsonl(self.folder / "metrics.jsonl")
+        write_csv(rows, self.folder / "metrics.csv")
+        plot_curves([self.folder], self.folder / "curves.png")
+        final = {}
+        for c in self.cfg.eval_conditions:
+            last = [r for r in rows if r["condition"] == c]
+            final[c] = last[-1]["return_mean"] if last else None
+        summary = {"seed": self.seed, "frames": self.frame, "episodes": self.episode, "final_return": final,
+                   "seconds": round(time.perf_counter() - self.t0, 1), "encoder_kind": self.source.kind,
+                   "trained_encoder": self.finetune, "action_repeat": self.action_repeat,
+                   "precision": "bf16" if getattr(self.agent, "bf16", False) else "fp32"}
+        write_json_atomic(self.folder / "summary.json", summary)
+        return summary
