@@ -49,12 +49,14 @@ def _returns(run, cond="normal", seed=0):
 
 
 def test_sac_learns_cartpole_balance_from_state(tmp_path):
-    s = evaluate(EvalConfig(encoder="state", algo="sac", env="dmc:cartpole-balance", frames=16000, seeds=1,
-                            eval_every=8000, eval_episodes=2, out=str(tmp_path / "sac"),
+    s = evaluate(EvalConfig(encoder="state", algo="sac", env="dmc:cartpole-balance", frames=32000, seeds=1,
+                            eval_every=16000, eval_episodes=2, out=str(tmp_path / "sac"),
                             options={"batch_size": 128, "hidden": 256, "seed_steps": 250}))
     curve = _returns(tmp_path / "sac")
-    assert [f for f, _ in curve] == [0, 8000, 16000]
-    assert curve[-1][1] > curve[0][1] + 200, curve  # measured: 287 -> 694
+    assert [f for f, _ in curve] == [0, 16000, 32000]
+    # measured (2-vCPU VM, seeds 0 / 1 / 2): 287 -> 997, 422 -> 865, 408 -> 989; at 16k frames one seed in
+    # three had not learnt yet (422 -> 383), which is why this runs 32k
+    assert curve[-1][1] > curve[0][1] + 300, curve
     assert s["final_return"]["normal"][0] == curve[-1][1]
     run = tmp_path / "sac" / "seed_0"
     for name in ("metrics.csv", "train.jsonl", "curves.png", "policy/policy.json", "policy/actor.safetensors",

@@ -51,6 +51,7 @@ class LoaderConfig:
     mask_ratio: float = 0.0  # DDM masking: area fraction of one stream per frame (0: off)
     depth_clip: float | None = None  # metres
     event_bins: int = 5  # voxel-grid bins per frame for event streams (DMR Eq. 8)
+    goal: bool = False  # nav datasets: obs["observation.goal"] (B, 2) at the window's last frame (GoT's input)
     seed: int = 0
     prefetch: int = 2
     device: str = "cpu"
@@ -79,6 +80,8 @@ class BatchLoader:
         self.set_kind(cfg.kind)
         self.rng = np.random.default_rng(cfg.seed)
         self.depth = {k: self._depth_scale(k) for k in keys if cache.depth_params(k) is not None}
+        if cfg.goal and "observation.goal" not in cache.arrays:
+            raise MmdsError("this encoder reads the goal, and the dataset has no observation.goal: use a nav: dataset")
         self.lowdim = [k for k in ("action", "next.reward", "next.done", "observation.state", "observation.physics",
                                    "episode_index") if k in cache.arrays]
         self._queue: queue.Queue | None = None
@@ -164,6 +167,11 @@ class BatchLoader:
             out[key] = x[:, :S * C].to(self.cfg.device, non_blocking=True)
             if with_next:
                 out_next[key] = x[:, C:].to(self.cfg.device, non_blocking=True)
+        if self.cfg.goal:  # the goal at o_t's (and o_t+1's) newest frame
+            goal = np.asarray(self.cache.arrays["observation.goal"][frames.ravel()], np.float32).reshape(B, W_, 2)
+            out["observation.goal"] = torch.from_numpy(goal[:, S - 1].copy()).to(self.cfg.device)
+            if with_next:
+                out_next["observation.goal"] = torch.from_numpy(goal[:, S].copy()).to(self.cfg.device)
         return out, out_next
 
     def frames(self, idx: np.ndarray) -> dict[str, torch.Tensor]:

@@ -48,6 +48,7 @@ class GoTEncoder(nn.Module):
     """``forward(obs) -> (B, width)``; see the module docstring."""
 
     uses_goal = True
+    channels_last = False  # the patch embedding is faster on contiguous inputs (SAC reads this)
 
     def __init__(self, streams: dict[str, int], image_size: tuple[int, int], fusion: str = "early",
                  patch: tuple[int, int] | list[int] = (16, 20), width: int = 256, blocks: int = 2, heads: int = 4,

@@ -313,10 +313,13 @@ class DMCMultiModalEnv(gym.Env):
         if seed is not None:
             self._seed_all(int(seed))
         ts = self._dmc.reset()
+        self._ended = False
         self._pending_events = {c.name: [] for c in self.cameras}
         return self._observe(ts, first=True)
 
     def step(self, action):
+        if getattr(self, "_ended", False):
+            raise MmdsError("the episode has ended (terminated or truncated): call reset() before stepping again")
         action = np.asarray(action, dtype=np.float64).reshape(self._dmc.action_spec().shape)
         reward, ts = 0.0, None
         for i in range(self.action_repeat):
@@ -329,6 +332,7 @@ class DMCMultiModalEnv(gym.Env):
         obs, info = self._observe(ts)
         terminated = bool(ts.last() and ts.discount == 0.0)
         truncated = bool(ts.last() and not terminated)
+        self._ended = terminated or truncated
         info["discount"] = float(ts.discount)
         return obs, reward, terminated, truncated, info
 
@@ -452,9 +456,9 @@ class DMCMultiModalEnv(gym.Env):
             if "events" in self.modalities
             else None,
             "action": {
-                "shape": list(self.action_space.shape),
-                "low": self.action_space.low.tolist(),
-                "high": self.action_space.high.tolist(),
+                "shape": list(self._dmc.action_spec().shape),
+                "low": np.broadcast_to(self._dmc.action_spec().minimum, self._dmc.action_spec().shape).tolist(),
+                "high": np.broadcast_to(self._dmc.action_spec().maximum, self._dmc.action_spec().shape).tolist(),
             },
         }
 

@@ -159,8 +159,11 @@ class SAC(nn.Module):
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)))
         self.target_entropy = -float(action_dim)
         self.set_precision(resolve_precision(cfg.precision, "cpu"))  # .to(device) resolves it again there
-        if encoder is not None:
-            encoder.to(memory_format=torch.channels_last)  # 1.2x faster convolutions on CPU (measured)
+        # conv trunks run channels-last (1.2x faster convolutions on CPU, measured); a transformer's patch
+        # embedding does not gain from it (GoT: 1.25x slower, measured), it says so with channels_last = False
+        self.channels_last = encoder is not None and getattr(encoder, "channels_last", True)
+        if self.channels_last:
+            encoder.to(memory_format=torch.channels_last)
         critic_params = list(self.critic.parameters()) + (list(encoder.parameters()) if encoder is not None else [])
         self.actor_opt = adam(self.actor.parameters(), lr=cfg.lr)
         self.critic_opt = adam(critic_params, lr=cfg.lr)
@@ -185,7 +188,8 @@ class SAC(nn.Module):
             return obs
         bf16 = self.bf16 and len(next(iter(obs.values()))) >= BF16_MIN_BATCH
         dtype = torch.bfloat16 if bf16 else torch.float32  # one pass: cast and channels-last together
-        obs = {k: v.to(dtype, memory_format=torch.channels_last) if v.dim() == 4 else v for k, v in obs.items()}
+        fmt = torch.channels_last if self.channels_last else torch.contiguous_format
+        obs = {k: v.to(dtype, memory_format=fmt) if v.dim() == 4 else v for k, v in obs.items()}
         with torch.autocast(self.log_alpha.device.type, dtype=torch.bfloat16, enabled=bf16):
             return self.encoder(obs).float()
 

@@ -64,6 +64,8 @@ class AutoEncoder(nn.Module):
         z = self.encoder(obs)
         metrics, total = {}, 0.0
         for key, x in obs.items():
+            if key.replace(".", "__") not in self.decoders:  # the goal (nav): an input, not reconstructed
+                continue
             target = x - x.mean(0, keepdim=True) if self.cfg.mean_frame else x
             rec = F.mse_loss(self.decoders[key.replace(".", "__")](z), target)
             metrics[f"rec/{key.split('.')[-1]}"] = rec.item()

@@ -8,6 +8,10 @@ so both build exactly the same modules. ``--encoder auto`` picks each paper's en
 | a2c | sagan | A2C Table 2 (SAGAN discriminator with self-attention) |
 | ddm | dissected, ``ddm`` trunks | DDM Appendix B.1 (per-modality 4-conv trunks, two branches) |
 | dmr, curl, ae, deepmdp, random | conv4 | the 4-layer CNN of DMR [46] / DrQ / SAC-AE / CURL |
+
+``--encoder got`` (the goal-guided transformer, nav datasets) applies to the methods that treat the
+encoder as a black box: curl, ae, deepmdp and random (a2c's attention is sagan's, dmr and ddm build
+conv trunks per modality).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from mmds.errors import MmdsError
 
 AUTO_ENCODER = {"a2c": "sagan", "ddm": "ddm"}
 DDM_TRUNKS = ("ddm", "conv4", "sagan")
+GOT_METHODS = ("curl", "ae", "deepmdp", "random")
 
 
 def method_table() -> dict:
@@ -38,7 +43,7 @@ def method_table() -> dict:
 def resolve_encoder(method: str, encoder: str, no_attention: bool = False) -> str:
     """``--encoder`` for ``method`` (``auto`` -> the paper's), checked."""
     enc = AUTO_ENCODER.get(method, "conv4") if encoder == "auto" else encoder
-    allowed = DDM_TRUNKS if method == "ddm" else ("conv4", "sagan")
+    allowed = DDM_TRUNKS if method == "ddm" else ("conv4", "sagan") + (("got",) if method in GOT_METHODS else ())
     if enc not in allowed:
         raise MmdsError(f"--encoder {encoder!r} does not apply to {method}: choose auto, {', '.join(allowed)}")
     if no_attention and enc != "sagan":

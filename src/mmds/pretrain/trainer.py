@@ -95,6 +95,7 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     from mmds.datasets.cache import load_cache
     from mmds.datasets.layout import write_json_atomic
     from mmds.datasets.loader import BatchLoader, LoaderConfig
+    from mmds.finetune.observe import GOT_DEPTH_CLIP
     from mmds.pretrain.build import build_method, resolve_encoder
     from mmds.pretrain.spread import holdout_episodes
 
@@ -108,8 +109,10 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     if not cache.image_keys:
         raise MmdsError(f"{cfg.data} has no image streams to pretrain on")
     # the same normalised inputs the exported encoder will see; method augmentations come on top
+    got = arch == "got"  # GoT reads the goal; its depth is clipped at 5 m (Depth Matters §3.5)
     lcfg = LoaderConfig(streams=cfg.streams, frame_stack=cfg.frame_stack, kind="obs", pad=0,
-                        seed=cfg.seed + 1000 * dist.rank, device=str(device))
+                        seed=cfg.seed + 1000 * dist.rank, device=str(device), goal=got,
+                        depth_clip=GOT_DEPTH_CLIP if got else None)
     n_ep = len(cache.episode_bounds)
     held = holdout_episodes(n_ep, cfg.holdout)
     loader = BatchLoader(cache, lcfg, episodes=[e for e in range(n_ep) if e not in held])

@@ -45,7 +45,12 @@ def nav_options(options: dict) -> nav_task.NavOptions:
             raise choose("nav option", k, list(fields))
         default = fields[k].default
         try:
-            out[k] = v if isinstance(default, str) else type(default)(v)
+            if isinstance(default, bool):
+                if str(v).lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(v)
+                out[k] = str(v).lower() in ("true", "1")
+            else:
+                out[k] = v if isinstance(default, str) else type(default)(v)
         except (TypeError, ValueError):
             raise MmdsError(f"nav option {k}={v!r}: expected a {type(default).__name__}") from None
     return nav_task.NavOptions(**out).check()
@@ -56,8 +61,10 @@ class NavEnv(DMCMultiModalEnv):
 
     def __init__(self, env_id: str = "nav:pointgoal", modalities=("rgb", "depth", "state"), cameras=None,
                  size=(128, 160), **kwargs):
-        task_opts = {k: kwargs.pop(k) for k in list(kwargs) if k in {f.name for f in
-                                                                      dataclasses.fields(nav_task.NavOptions)}}
+        import inspect
+
+        base = set(inspect.signature(DMCMultiModalEnv.__init__).parameters)
+        task_opts = {k: kwargs.pop(k) for k in list(kwargs) if k not in base and k != "env_options"}
         task_opts.update(kwargs.pop("env_options", None) or {})
         self.options = nav_options(task_opts)
         super().__init__(env_id, modalities=modalities, cameras=cameras, size=size, **kwargs)
@@ -116,25 +123,24 @@ class NavEnv(DMCMultiModalEnv):
         info["reward_terms"] = dict(self.nav.terms)
         return obs, reward, terminated, truncated, info
 
-    def expert_action(self, lookahead: float = 0.6) -> np.ndarray:
+    def expert_action(self, lookahead: float = 0.5) -> np.ndarray:
         """The shortest-path follower's action: steer to the point ``lookahead`` metres along the grid
-        geodesic; drive when roughly facing it (continuous), or the stride that best follows it (discrete)."""
+        geodesic (planned with extra clearance where it can be), turning on the spot when facing more
+        than 20 deg away from it (continuous), or the stride that best follows it (discrete)."""
         t = self.nav
         x, y, yaw = self.physics.robot_pose()
-        path = t.geodesic.path(t.layout.cell(x, y))
-        if len(path) < 2:  # off the grid's free space (touching a wall): head for the goal
+        cell = t.layout.cell(x, y)
+        path = t.expert_geodesic().path(cell)
+        if len(path) < 2 or np.hypot(t.goal[0] - x, t.goal[1] - y) < lookahead:
             tx, ty = t.goal
         else:
-            k = min(len(path) - 1, max(1, int(round(lookahead / 0.1))))
-            tx, ty = t.layout.centre(*path[k])
-            if np.hypot(t.goal[0] - x, t.goal[1] - y) < lookahead:
-                tx, ty = t.goal
+            tx, ty = t.layout.centre(*path[min(len(path) - 1, max(1, int(round(lookahead / 0.1))))])
         err = (np.arctan2(ty - y, tx - x) - yaw + np.pi) % (2 * np.pi) - np.pi
         o = self.options
         if o.actions == "discrete":
             return np.array([0 if abs(err) < np.deg2rad(20) else (1 if err > 0 else 2)])
         w = float(np.clip(3.0 * err, -o.w_max, o.w_max))
-        v = float(o.v_max * np.clip(np.cos(err), 0.0, 1.0) ** 2) if abs(err) < np.pi / 2 else 0.0
+        v = float(o.v_max * np.cos(err) ** 2) if abs(err) < np.deg2rad(20) else 0.0
         return np.array([v, w], np.float32)
 
     def describe(self) -> dict:

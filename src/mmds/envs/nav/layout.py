@@ -24,6 +24,8 @@ import numpy as np
 from mmds.errors import MmdsError, choose
 
 RESOLUTION = 0.1  # m per grid cell
+ROBOT_RADIUS = 0.2  # m (the robot of mmds.envs.nav.model)
+CLEARANCE = 0.05  # m beyond the robot's radius kept free (start / goal cells, connectivity)
 WALL_T = 0.1  # wall half-thickness is WALL_T / 2
 WALL_H = 2.0  # m
 DOOR = (1.1, 1.6)  # doorway width range (m)
@@ -68,7 +70,7 @@ class Layout:
     floor_rgb: tuple[float, float, float]
     floor_texture: int  # index into the model's floor textures
     wall_texture: int
-    kind: str  # rooms | corridor
+    kind: str  # rooms | corridor | room (no interior walls)
     doors: tuple[tuple[float, float], ...] = field(default=())  # doorway centres (x, y)
 
     @property
@@ -122,9 +124,10 @@ def layout_seeds(layouts: str | int) -> tuple[int, ...]:
     return LAYOUT_SETS[layouts]
 
 
-def generate(seed: int, width: float = 14.0, depth: float = 8.0, obstacles: int = 10) -> Layout:
-    """The layout of ``seed`` (deterministic): partitions with doorways or a corridor, then up to
-    ``obstacles`` boxes and cylinders kept clear of doorways, in seeded colours and textures."""
+def generate(seed: int, width: float = 14.0, depth: float = 8.0, obstacles: int = 10, interior: bool = True) -> Layout:
+    """The layout of ``seed`` (deterministic): partitions with doorways or a corridor (``interior``; else
+    one empty room), then up to ``obstacles`` boxes and cylinders kept clear of doorways, in seeded
+    colours and textures."""
     if not (4.0 <= width <= 40.0 and 4.0 <= depth <= 40.0):
         raise MmdsError(f"arena {width} x {depth} m: each side must be from 4 to 40 m")
     if not 0 <= int(obstacles) <= 24:
@@ -136,7 +139,9 @@ def generate(seed: int, width: float = 14.0, depth: float = 8.0, obstacles: int 
              Box(hw - t, 0.0, t, hd, wall_rgb), Box(-hw + t, 0.0, t, hd, wall_rgb)]
     doors: list[tuple[float, float]] = []
     kind = "corridor" if rng.random() < 0.3 else "rooms"
-    if kind == "rooms":
+    if not interior:
+        kind = "room"
+    elif kind == "rooms":
         # one or two partition walls across the arena's width, each with a doorway
         n = int(rng.integers(1, 3))
         if n == 1:
@@ -155,7 +160,7 @@ def generate(seed: int, width: float = 14.0, depth: float = 8.0, obstacles: int 
             xc = rng.uniform(x0 + w / 2 + 0.6, x1 - w / 2 - 0.6) if x1 - x0 > w + 1.4 else (x0 + x1) / 2
             walls += _wall_with_gap_x(float(y), x0, x1, xc, w, wall_rgb)
             doors.append((float(xc), float(y)))
-    else:
+    elif kind == "corridor":
         # a corridor along the width: two walls, each open at two places
         half = rng.uniform(0.8, 1.1)
         yc = rng.uniform(-hd / 3, hd / 3)
@@ -167,9 +172,22 @@ def generate(seed: int, width: float = 14.0, depth: float = 8.0, obstacles: int 
             walls += _wall_with_gaps_x(float(y), -hw, hw, [float(g) for g in gaps], w, wall_rgb)
             doors += [(float(g), float(y)) for g in gaps]
     boxes, cyls = _obstacles(rng, width, depth, walls, doors, int(obstacles))
-    return Layout(int(seed), float(width), float(depth), tuple(walls), tuple(boxes), tuple(cyls),
-                  FLOOR_COLOURS[rng.integers(len(FLOOR_COLOURS))], int(rng.integers(N_FLOOR_TEXTURES)),
-                  int(rng.integers(N_WALL_TEXTURES)), kind, tuple(doors))
+    floor_rgb = FLOOR_COLOURS[rng.integers(len(FLOOR_COLOURS))]
+    floor_tex, wall_tex = int(rng.integers(N_FLOOR_TEXTURES)), int(rng.integers(N_WALL_TEXTURES))
+    placed = [("box", b) for b in boxes] + [("cyl", c) for c in cyls]
+    placed.sort(key=lambda o: o[1].x)  # a fixed order to drop from
+    while True:  # one connected free space for the robot: drop obstacles that cut it until it is
+        lay = Layout(int(seed), float(width), float(depth), tuple(walls), tuple(o for k, o in placed if k == "box"),
+                     tuple(o for k, o in placed if k == "cyl"), floor_rgb, floor_tex, wall_tex, kind, tuple(doors))
+        if _connected(lay) or not placed:
+            return lay
+        placed.pop(int(rng.integers(len(placed))))
+
+
+def _connected(lay: Layout) -> bool:
+    from scipy import ndimage
+
+    return ndimage.label(lay.free(ROBOT_RADIUS + CLEARANCE))[1] == 1
 
 
 def _wall_with_gap_y(x, y0, y1, yc, w, rgb) -> list[Box]:
@@ -216,12 +234,23 @@ def _obstacles(rng, width, depth, walls, doors, n) -> tuple[list[Box], list[Cyli
     return boxes, cyls
 
 
+def clearance_cost(layout: Layout, margin: float = 0.3, weight: float = 6.0) -> np.ndarray:
+    """Per-cell step cost ``1 + weight x (1 - c / margin)`` where the robot's clearance ``c`` (m from its
+    edge to the nearest wall or obstacle) is below ``margin``, else 1 (the expert's planning cost)."""
+    from scipy import ndimage
+
+    c = ndimage.distance_transform_edt(~layout.occupancy) * RESOLUTION - ROBOT_RADIUS
+    return 1.0 + weight * np.clip(1.0 - c / margin, 0.0, 1.0)
+
+
 class Geodesic:
     """Shortest paths on a layout's free cells (8-connected, diagonal steps sqrt(2) cells), from one
     goal cell to every cell: SciPy's Dijkstra (``scipy.sparse.csgraph``). Distances in metres,
-    ``inf`` where the goal cannot be reached."""
+    ``inf`` where the goal cannot be reached. ``cost`` (per cell, >= 1) weights each step by the mean
+    cost of its two cells: paths that keep clear of walls (:func:`clearance_cost`); distances are
+    then costs, not metres."""
 
-    def __init__(self, free: np.ndarray, goal: tuple[int, int]):
+    def __init__(self, free: np.ndarray, goal: tuple[int, int], cost: np.ndarray | None = None):
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import dijkstra
 
@@ -239,7 +268,9 @@ class Geodesic:
                 ok &= free[rs2, cs] & free[rs, cs2]
             src.append(idx[rs, cs][ok])
             dst.append(idx[rs2, cs2][ok])
-            w.append(np.full(int(ok.sum()), RESOLUTION * (np.sqrt(2.0) if di and dj else 1.0)))
+            step_m = RESOLUTION * (np.sqrt(2.0) if di and dj else 1.0)
+            w.append(step_m * (0.5 * (cost[rs, cs][ok] + cost[rs2, cs2][ok]) if cost is not None else 1.0)
+                     * np.ones(int(ok.sum())))
         s, d, ww = np.concatenate(src), np.concatenate(dst), np.concatenate(w)
         graph = coo_matrix((np.concatenate([ww, ww]), (np.concatenate([s, d]), np.concatenate([d, s]))),
                            shape=(rows * cols, rows * cols)).tocsr()

@@ -21,9 +21,8 @@ import mujoco
 import numpy as np
 from dm_control import mujoco as dm_mujoco
 
-from mmds.envs.nav.layout import N_FLOOR_TEXTURES, N_WALL_TEXTURES, WALL_H, Layout
+from mmds.envs.nav.layout import N_FLOOR_TEXTURES, N_WALL_TEXTURES, ROBOT_RADIUS, WALL_H, Layout
 
-ROBOT_RADIUS = 0.2  # m
 ROBOT_Z = 0.13  # chassis centre height (m)
 POOL = {"wall": 24, "box": 24, "cyl": 24}
 PARK_Z = -10.0
@@ -76,8 +75,8 @@ def scene_xml(width: float, depth: float) -> str:
       <joint name="x" type="slide" axis="1 0 0"/>
       <joint name="y" type="slide" axis="0 1 0"/>
       <joint name="yaw" type="hinge" axis="0 0 1"/>
-      <geom name="chassis" type="cylinder" size="{ROBOT_RADIUS} 0.11" mass="5" rgba=".15 .15 .18 1" contype="2"
-            conaffinity="1"/>
+      <geom name="chassis" type="cylinder" size="{ROBOT_RADIUS} 0.11" mass="5" rgba=".15 .15 .18 1" solref="0.01 1"
+            contype="2" conaffinity="1"/>
       <geom name="mast" type="box" pos="0.12 0 0.17" size="0.03 0.06 0.08" mass="0.2" rgba=".2 .2 .2 1" contype="2"
             conaffinity="1"/>
       <camera name="head" pos="{ROBOT_RADIUS:g} 0 0.25" xyaxes="0 -1 0 0 0 1" fovy="{CAMERA_FOVY:g}"/>
@@ -111,14 +110,21 @@ class NavPhysics(dm_mujoco.Physics):
 
     def robot_contacts(self) -> int:
         """Contacts between the robot and anything but the floor (walls, obstacles)."""
-        robot = self._robot_geoms
-        floor = self._floor
-        n = 0
-        for c in self.data.contact[: self.data.ncon]:
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if (g1 in robot) != (g2 in robot) and floor not in (g1, g2) and c.dist < 1e-3:
-                n += 1
-        return n
+        n = int(self.data.ncon)
+        if n == 0:
+            return 0
+        c = self.data.contact
+        g1, g2, dist = c.geom1[:n], c.geom2[:n], c.dist[:n]
+        robot = self._robot_mask
+        hit = (robot[g1] != robot[g2]) & (g1 != self._floor) & (g2 != self._floor) & (dist < 1e-3)
+        return int(hit.sum())
+
+    @property
+    def _robot_mask(self) -> np.ndarray:
+        if not hasattr(self, "_robot_m"):
+            self._robot_m = np.zeros(self.model.ngeom, bool)
+            self._robot_m[list(self._robot_geoms)] = True
+        return self._robot_m
 
     @property
     def _robot_geoms(self) -> set[int]:
@@ -129,7 +135,9 @@ class NavPhysics(dm_mujoco.Physics):
 
     @property
     def _floor(self) -> int:
-        return int(self.model.name2id("floor", "geom"))
+        if not hasattr(self, "_floor_id"):
+            self._floor_id = int(self.model.name2id("floor", "geom"))
+        return self._floor_id
 
 
 def load_physics(width: float, depth: float) -> NavPhysics:

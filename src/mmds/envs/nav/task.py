@@ -29,15 +29,15 @@ from dm_control.rl import control
 from dm_control.suite import base
 from dm_env import specs
 
-from mmds.envs.nav.layout import Geodesic, Layout, generate, layout_seeds
-from mmds.envs.nav.model import ROBOT_RADIUS, NavPhysics, apply_layout, load_physics
+from mmds.envs.nav.layout import CLEARANCE, ROBOT_RADIUS, Geodesic, Layout, clearance_cost, generate, layout_seeds
+from mmds.envs.nav.model import NavPhysics, apply_layout, load_physics
 from mmds.errors import MmdsError, choose
 
 ACTIONS = ("continuous", "discrete")
 COLLISIONS = ("terminate", "count")
+EXPERT_MARGIN = 0.35  # m of clearance the expert's plan prefers
 #: discrete mode (A2C / RoboTHOR): forward 0.25 m, turn left 30 deg, turn right 30 deg per step
 DISCRETE = ((0.25, 0.0), (0.0, np.deg2rad(30.0)), (0.0, -np.deg2rad(30.0)))
-CLEARANCE = 0.05  # m beyond the robot's radius kept free around start and goal cells
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,7 @@ class NavOptions:
     collision: str = "terminate"  # terminate | count
     arena: str = "14x8"  # width x depth in metres (Depth Matters Table 2)
     obstacles: int = 10
+    interior: bool = True  # partition walls / corridors; False: one empty room (with its obstacles)
     min_goal_distance: float = 6.0  # m, geodesic (Table 2)
     goal_radius: float = 0.5  # xi (m)
     max_steps: int = 300  # agent steps (Table 2)
@@ -70,8 +71,9 @@ class NavOptions:
 
     @property
     def control_timestep(self) -> float:
-        """Seconds per agent step: 0.1 s continuous; discrete strides take 0.25 s (1 m/s, 120 deg/s)."""
-        return 0.1 if self.actions == "continuous" else 0.25
+        """Seconds per agent step: 0.1 s continuous; a discrete stride takes 0.3 s (0.83 m/s or 100 deg/s,
+        inside v_max and w_max)."""
+        return 0.1 if self.actions == "continuous" else 0.3
 
     def check(self) -> NavOptions:
         if self.actions not in ACTIONS:
@@ -103,7 +105,7 @@ class PointGoal(base.Task):
             if len(self._layouts) > 64:
                 self._layouts.clear()
             w, d = self.opts.size
-            lay = generate(seed, w, d, self.opts.obstacles)
+            lay = generate(seed, w, d, self.opts.obstacles, self.opts.interior)
             self._layouts[seed] = (lay, lay.free(ROBOT_RADIUS + CLEARANCE))
         return self._layouts[seed]
 
@@ -121,6 +123,7 @@ class PointGoal(base.Task):
         goals = np.argwhere(ok)
         goal = tuple(goals[self.random.randint(len(goals))])
         self.geodesic = Geodesic(free, goal)
+        self._expert_geodesic = None  # built on first use (the expert keeps a wider berth)
         self.start_cell, self.goal_cell = start, goal
         self.goal = np.array(self.layout.centre(*goal))
         x, y = self.layout.centre(*start)
@@ -133,6 +136,15 @@ class PointGoal(base.Task):
         self.collided = self.succeeded = False
         self._prev_d = self.distance(physics)
         self._reward = 0.0
+
+    def expert_geodesic(self) -> Geodesic:
+        """The expert's plan: shortest paths weighted to keep ``EXPERT_MARGIN`` of clearance where the
+        layout allows (SPL uses the unweighted :attr:`geodesic`)."""
+        if self._expert_geodesic is None:
+            free = self.layout_for(self.layout.seed)[1]
+            cost = clearance_cost(self.layout, EXPERT_MARGIN)
+            self._expert_geodesic = Geodesic(free, self.goal_cell, cost)
+        return self._expert_geodesic
 
     def distance(self, physics: NavPhysics) -> float:
         x, y, _ = physics.robot_pose()
