@@ -125,6 +125,8 @@ def eval_(
                                              "(0: 3, got 1; 4 with rgb gives GoT's 4RGB).")] = 0,
     fusion: Annotated[str, typer.Option(help="--encoder got: early, parallel or late (Depth Matters §3.4).")]
     = "early",
+    encoder_option: Annotated[list[str], typer.Option("--encoder-option", help="Build option of scratch / got "
+                                                      "key=value (repeatable), e.g. width=128.")] = [],  # noqa: B006
     env_option: Annotated[list[str], typer.Option("--env-option", help="Task option key=value (repeatable), e.g. "
                                                   "actions=discrete, collision=count.")] = [],  # noqa: B006
     condition: Annotated[str, typer.Option(help="Training condition (see `mmds envs`).")] = "normal",
@@ -164,7 +166,8 @@ def eval_(
     hw = image_size(size) if size else (0, 0)
     cfg = EvalConfig(encoder=encoder, mode=mode, algo=algo, env=env, modalities=csv(modalities),
                      cameras=csv(cameras), size=hw[0] if hw[0] == hw[1] else hw, frame_stack=frame_stack,
-                     fusion=fusion, env_options=options(env_option), condition=condition,
+                     fusion=fusion, encoder_options=options(encoder_option), env_options=options(env_option),
+                     condition=condition,
                      eval_conditions=csv(eval_conditions), frames=parse_frames(frames), seeds=seeds, seed=seed,
                      eval_every=parse_frames(eval_every) if eval_every else 0,
                      eval_episodes=eval_episodes, action_repeat=action_repeat or None, parallel=parallel,

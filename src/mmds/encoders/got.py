@@ -51,15 +51,15 @@ class GoTEncoder(nn.Module):
     channels_last = False  # the patch embedding is faster on contiguous inputs (SAC reads this)
 
     def __init__(self, streams: dict[str, int], image_size: tuple[int, int], fusion: str = "early",
-                 patch: tuple[int, int] | list[int] = (16, 20), width: int = 256, blocks: int = 2, heads: int = 4,
+                 patch: tuple[int, int] | list[int] | None = None, width: int = 256, blocks: int = 2, heads: int = 4,
                  gray: list[str] | tuple[str, ...] = (), rgb_noise: float = 0.05):
         super().__init__()
         if fusion not in FUSIONS:
             raise ValueError(f"fusion {fusion!r}: choose one of {', '.join(FUSIONS)}")
         H, W = image_size
-        ph, pw = patch
+        ph, pw = patch or (H // 8, W // 8)  # an 8 x 8 grid of patches: 16 x 20 at 128 x 160 (the paper's)
         if H % ph or W % pw:
-            raise ValueError(f"image {H}x{W} is not a whole number of {ph}x{pw} patches")
+            raise ValueError(f"image {H}x{W} is not a whole number of {ph}x{pw} patches (give a size divisible by 8)")
         self.streams, self.fusion, self.gray = list(streams), fusion, [f for f in gray if f in streams]
         self.rgb_noise = float(rgb_noise)
         # channels each stream contributes after the gray transform (3 per frame -> 1 per frame)

@@ -37,6 +37,7 @@ class EvalConfig:
     size: int | tuple[int, int] = 0  # side or (height, width); 0: the task's (84; nav 128 x 160)
     frame_stack: int = 0  # scratch / random / got; 0: 3 (DrQ) or 1 for got (an exported encoder brings its own)
     fusion: str = "early"  # got: early | parallel | late (Depth Matters §3.4)
+    encoder_options: dict = field(default_factory=dict)  # scratch / got build options (got: width, blocks, ...)
     condition: str = "normal"
     eval_conditions: tuple[str, ...] = ("normal",)
     frames: int = 100_000

@@ -110,7 +110,7 @@ SCRATCH_MODALITIES = ("rgb", "depth")  # of scratch / random when --modalities i
 
 
 def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...], size, frame_stack: int,
-            depth_clip: float, seed: int, fusion: str = "early") -> Source:
+            depth_clip: float, seed: int, fusion: str = "early", encoder_options: dict | None = None) -> Source:
     """``--encoder`` + the command's modalities -> a :class:`Source` (encoder built or loaded, on CPU).
 
     An exported encoder brings its own streams (``modalities`` empty: those; given: they must
@@ -143,11 +143,15 @@ def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...],
         torch.manual_seed(seed)
         hw = (size, size) if isinstance(size, int) else tuple(size)
         stacked = {f: c * frame_stack for f, c in streams.items()}
-        if encoder == "got":
-            gray_streams = [f for f in streams if gray and norm[f]["kind"] == "rgb"]
-            enc = encoders.build("got", stacked, hw, fusion=fusion, gray=gray_streams)
-        else:
-            enc = encoders.build("conv4", stacked, hw)
+        opts = dict(encoder_options or {})
+        try:
+            if encoder == "got":
+                gray_streams = [f for f in streams if gray and norm[f]["kind"] == "rgb"]
+                enc = encoders.build("got", stacked, hw, **({"fusion": fusion, "gray": gray_streams} | opts))
+            else:
+                enc = encoders.build("conv4", stacked, hw, **opts)
+        except (TypeError, ValueError) as exc:
+            raise MmdsError(f"--encoder-option for {encoder}: {str(exc).splitlines()[0][:160]}") from None
         return Source(encoder, mods, cams, size, frame_stack, streams, norm, enc)
     path = Path(encoder)
     if not path.is_dir():

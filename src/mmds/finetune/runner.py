@@ -35,7 +35,7 @@ def evaluate(cfg: EvalConfig, progress=None) -> dict:
     cfg = resolved(cfg)
     check(cfg)
     resolve(cfg.encoder, cfg.modalities, cfg.cameras, cfg.size, cfg.frame_stack, 1.0, cfg.seed,  # its errors first
-            fusion=cfg.fusion)
+            fusion=cfg.fusion, encoder_options=cfg.encoder_options)
     from mmds.perf import tune_malloc
 
     tune_malloc()

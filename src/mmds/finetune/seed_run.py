@@ -124,7 +124,8 @@ class SeedRun:
         self.cfg, self.seed, self.folder, self.progress = cfg, seed, folder, progress
         self.device = resolve_device(cfg.device)
         source = resolve(cfg.encoder, cfg.modalities, cfg.cameras, cfg.size, cfg.frame_stack,
-                         depth_clip=self._depth_clip(cfg, seed), seed=seed, fusion=cfg.fusion)
+                         depth_clip=self._depth_clip(cfg, seed), seed=seed, fusion=cfg.fusion,
+                         encoder_options=cfg.encoder_options)
         self.finetune = cfg.encoder in ("scratch", "got") or (cfg.mode == "finetune" and source.kind == "path")
         self.eval_envs = {c: make_eval_env(cfg, source, c, seed + EVAL_SEED_OFFSET) for c in cfg.eval_conditions}
         probe = next(iter(self.eval_envs.values()))
