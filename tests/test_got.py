@@ -196,3 +196,32 @@ def test_pretraining_methods_train_got_on_a_nav_dataset(tmp_path):
 
     with pytest.raises(MmdsError, match="does not apply to ddm"):
         pretrain(PretrainConfig(method="ddm", data=str(data), encoder="got", steps=1, out=str(tmp_path / "x")))
+
+
+@pytest.mark.parametrize("kwargs,match", [({"blocks": 5000}, "blocks must be"), ({"width": 4096}, "width must be"),
+                                          ({"fusion": "sideways"}, "does not describe"), ({"heads": 0}, "heads must")])
+def test_a_hostile_got_encoder_json_is_refused_before_anything_is_built(tmp_path, kwargs, match):
+    from mmds.errors import MmdsRuntimeError
+
+    enc = encoders.build("got", {RGB: 3, DEPTH: 1}, (64, 80), width=32)
+    path = encoders.export(enc, tmp_path / "e", frame_stack=1)
+    cfg = json.loads((path / "encoder.json").read_text())
+    cfg["kwargs"].update(kwargs)
+    (path / "encoder.json").write_text(json.dumps(cfg))
+    with pytest.raises(MmdsRuntimeError, match=match):
+        encoders.load(path)
+
+
+def test_an_exported_got_drives_frozen_ppo_with_discrete_actions(tmp_path):
+    torch.manual_seed(0)
+    enc = encoders.build("got", {RGB: 3, DEPTH: 1}, (64, 80), width=32)
+    norm = {RGB: {"kind": "rgb", "scale": 1 / 255}, DEPTH: {"kind": "depth", "clip": 5.0}}
+    path = encoders.export(enc, tmp_path / "enc", frame_stack=1, normalisation=norm, method="test")
+    evaluate(EvalConfig(env="nav:pointgoal", encoder=str(path), mode="frozen", algo="ppo", frames=16, seeds=1,
+                        eval_every=8, eval_episodes=1, out=str(tmp_path / "run"),
+                        env_options={"actions": "discrete", "max_steps": 6},
+                        options={"num_envs": 2, "rollout_steps": 4, "minibatch_size": 8, "hidden": 16, "epochs": 1}))
+    rows = [json.loads(x) for x in (tmp_path / "run" / "seed_0" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["frame"] for r in rows] == [0, 8, 16] and "spl_mean" in rows[-1]
+    after = encoders.load(tmp_path / "run" / "seed_0" / "policy" / "encoder").state_dict()
+    assert all(torch.equal(enc.state_dict()[k], v) for k, v in after.items())  # frozen: untouched

@@ -84,6 +84,7 @@ def export(encoder: nn.Module, path: str | Path, **extra) -> Path:
 
 
 MAX_SIDE, MAX_CHANNELS, MAX_STREAMS, MAX_WIDTH = 512, 64, 16, 8192
+GOT_LIMITS = {"width": 1024, "blocks": 12, "heads": 16}
 _FEATURE = re.compile(r"observation\.(images|events)\.[A-Za-z0-9_]{1,64}")
 
 
@@ -119,6 +120,10 @@ def check_config(cfg: object, where: Path) -> None:
 
     if any(abs(i) > MAX_WIDTH for i in ints(kwargs)):
         raise bad(f"an integer in kwargs is above {MAX_WIDTH}")
+    for key, hi in GOT_LIMITS.items() if cfg["arch"] == "got" else ():  # depth x width is what costs memory
+        v = kwargs.get(key)
+        if v is not None and not (type(v) is int and 1 <= v <= hi):
+            raise bad(f"got's {key} must be an integer from 1 to {hi}")
 
 
 def load(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
