@@ -23,6 +23,7 @@ def test_a_layout_is_a_function_of_its_seed_and_the_sets_are_disjoint():
     assert len(LAYOUT_SETS["train"]) == 4 and len(LAYOUT_SETS["test"]) >= 100
     kinds = {generate(s).kind for s in LAYOUT_SETS["test"][:40]}
     assert kinds == {"rooms", "corridor"}  # both generators are used
+    assert {generate(s).kind for s in LAYOUT_SETS["train"]} == {"rooms", "corridor"}  # and trained on
     env = _env(layouts="test", seed=0)
     seen = {env.reset(seed=i)[1]["layout"] for i in range(12)}
     assert seen <= set(LAYOUT_SETS["test"]) and len(seen) > 6
@@ -90,6 +91,20 @@ def test_reward_terms_are_depth_matters_equations():
     t._prev_d = t.distance(env.physics)
     _, r, term, _, info = env.step(np.array([1.0, 0.0]))
     assert info["success"] and term and info["reward_terms"]["r_g"] == 100.0
+
+
+def test_a_goal_or_collision_on_the_last_step_is_terminal_not_a_time_out():
+    env = _env(seed=0, obstacles=0, interior=False, max_steps=1)
+    env.reset(seed=2)
+    gx, gy = env.nav.goal
+    env.physics.set_robot_pose(gx - 0.55, gy, 0.0)
+    env.physics.forward()
+    env.nav._prev_d = env.nav.distance(env.physics)
+    _, _, term, trunc, info = env.step(np.array([1.0, 0.0]))
+    assert info["success"] and term and not trunc and info["discount"] == 0.0
+    env.reset(seed=3)
+    _, _, term, trunc, info = env.step(np.array([0.0, 0.0]))
+    assert not term and trunc  # the time limit alone: truncated
 
 
 def test_goal_observation_is_distance_and_bearing_in_the_robot_frame():

@@ -119,6 +119,10 @@ class NavEnv(DMCMultiModalEnv):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(self.command(action))
+        if self.nav.succeeded or (self.nav.collided and self.options.collision == "terminate"):
+            # dm_control ends an episode at its step limit before asking the task: a goal or collision on
+            # the last step is still terminal (no bootstrapping past the +100 / -100)
+            terminated, truncated, info["discount"] = True, False, 0.0
         info.update(self.nav.metrics())
         info["reward_terms"] = dict(self.nav.terms)
         return obs, reward, terminated, truncated, info

@@ -8,7 +8,7 @@ radius (the configuration space the robot centre moves in), on which shortest pa
 expert) are computed with SciPy's Dijkstra over the 8-connected grid.
 
 Two disjoint layout sets (:data:`LAYOUT_SETS`): ``train`` (4 seeds, as A2C's 4 RoboTHOR training
-scenes) and ``test`` (1000 other seeds, never used for training).
+scenes, rooms and a corridor) and ``test`` (1000 other seeds, never used for training).
 
 Coordinates: metres, x along the arena's width, y along its depth, origin at the arena's centre;
 grid cell (row i, column j) covers y in [y0 + i r, y0 + (i+1) r), x likewise.
@@ -29,8 +29,9 @@ CLEARANCE = 0.05  # m beyond the robot's radius kept free (start / goal cells, c
 WALL_T = 0.1  # wall half-thickness is WALL_T / 2
 WALL_H = 2.0  # m
 DOOR = (1.1, 1.6)  # doorway width range (m)
-#: layout seeds of each set: disjoint by construction (train 0..3, test 1_000_000 + 0..999)
-LAYOUT_SETS = {"train": tuple(range(4)), "test": tuple(range(1_000_000, 1_001_000))}
+#: layout seeds of each set, disjoint by construction: train = 3 room layouts and 1 corridor (seeds 0, 1, 2, 5:
+#: both kinds the test set has, about its 7 : 3 mix), test = 1_000_000 + 0..999
+LAYOUT_SETS = {"train": (0, 1, 2, 5), "test": tuple(range(1_000_000, 1_001_000))}
 WALL_COLOURS = ((0.82, 0.80, 0.74), (0.62, 0.70, 0.78), (0.78, 0.66, 0.58), (0.70, 0.74, 0.64), (0.9, 0.9, 0.9))
 FLOOR_COLOURS = ((0.55, 0.45, 0.35), (0.40, 0.42, 0.45), (0.62, 0.58, 0.50), (0.35, 0.40, 0.32))
 N_FLOOR_TEXTURES, N_WALL_TEXTURES = 3, 2
@@ -208,7 +209,7 @@ def _wall_with_gaps_x(y, x0, x1, centres, w, rgb) -> list[Box]:
 
 
 def _obstacles(rng, width, depth, walls, doors, n) -> tuple[list[Box], list[Cylinder]]:
-    """Up to ``n`` obstacles, 0.7 m clear of walls' doorways and 0.3 m of each other."""
+    """Up to ``n`` obstacles, 0.9 m clear of doorways and 0.3 m of each other."""
     boxes: list[Box] = []
     cyls: list[Cylinder] = []
     placed: list[tuple[float, float, float]] = []  # x, y, bounding radius
