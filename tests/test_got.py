@@ -135,13 +135,14 @@ def test_got_sac_and_discrete_ppo_on_nav_end_to_end(tmp_path):
     run = tmp_path / "got"
     cmd = [sys.executable, "-m", "mmds", "eval", "--env", "nav:pointgoal", "--encoder", "got", "--frames", "24",
            "--seeds", "1", "--eval-every", "12", "--eval-episodes", "1", "--eval-conditions", "normal,layouts=test",
-           "--env-option", "max_steps=8", "--env-option", "arena=8x6", "--fusion", "parallel", "--out", str(run)]
+           "--env-option", "max_steps=8", "--env-option", "arena=8x6", "--fusion", "parallel", "--size", "80x64",
+           "--encoder-option", "width=32", "--out", str(run)]
     for k, v in TINY.items():
         cmd += ["--option", f"{k}={v}"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["config"]["size"] == [128, 160] and cfg["agent"]["discount"] == 0.999  # GoT-SAC's Table 1
+    assert cfg["config"]["size"] == [64, 80] and cfg["agent"]["discount"] == 0.999  # GoT-SAC's Table 1
     assert cfg["agent"]["replay_size"] == 20000 and cfg["agent"]["grad_clip"] == 1.0
     rows = [json.loads(x) for x in (run / "seed_0" / "metrics.jsonl").read_text().splitlines()]
     assert {r["condition"] for r in rows} == {"normal", "layouts=test"}
@@ -149,7 +150,7 @@ def test_got_sac_and_discrete_ppo_on_nav_end_to_end(tmp_path):
     train = [json.loads(x) for x in (run / "seed_0" / "train.jsonl").read_text().splitlines()]
     assert "success" in train[0] and "collisions" in train[0]
     enc_cfg = json.loads((run / "seed_0" / "policy" / "encoder" / "encoder.json").read_text())
-    assert enc_cfg["arch"] == "got" and enc_cfg["kwargs"]["fusion"] == "parallel"
+    assert enc_cfg["arch"] == "got" and enc_cfg["kwargs"]["fusion"] == "parallel" and enc_cfg["kwargs"]["width"] == 32
     assert enc_cfg["normalisation"][DEPTH]["clip"] == 5.0
 
     ppo = tmp_path / "ppo"
@@ -173,7 +174,7 @@ def test_got_sac_and_discrete_ppo_on_nav_end_to_end(tmp_path):
     for policy, opts in ((run / "seed_0" / "policy", {"max_steps": 8, "arena": "8x6"}),
                          (ppo / "seed_0" / "policy", {"actions": "discrete", "collision": "count"})):
         out = tmp_path / f"ds_{policy.parent.parent.name}"
-        collect(CollectConfig(out=str(out), env="nav:pointgoal", episodes=1, max_steps=4, size=(128, 160),
+        collect(CollectConfig(out=str(out), env="nav:pointgoal", episodes=1, max_steps=4, size=(64, 80),
                               modalities=("rgb", "depth", "state"), policy=str(policy), env_options=opts))
         info = json.loads((out / "meta" / "info.json").read_text())
         assert "observation.goal" in info["features"]
@@ -184,7 +185,7 @@ def test_pretraining_methods_train_got_on_a_nav_dataset(tmp_path):
     from mmds.pretrain.trainer import PretrainConfig, pretrain
 
     data = tmp_path / "nav"
-    collect(CollectConfig(out=str(data), env="nav:pointgoal", episodes=3, max_steps=12, size=(128, 160),
+    collect(CollectConfig(out=str(data), env="nav:pointgoal", episodes=3, max_steps=12, size=(64, 80),
                           modalities=("rgb", "depth", "state"), policy="expert", noise=0.2,
                           env_options={"arena": "8x6", "min_goal_distance": 3.0}))
     s = pretrain(PretrainConfig(method="curl", data=str(data), encoder="got", batch_size=8, steps=20,
@@ -225,3 +226,16 @@ def test_an_exported_got_drives_frozen_ppo_with_discrete_actions(tmp_path):
     assert [r["frame"] for r in rows] == [0, 8, 16] and "spl_mean" in rows[-1]
     after = encoders.load(tmp_path / "run" / "seed_0" / "policy" / "encoder").state_dict()
     assert all(torch.equal(enc.state_dict()[k], v) for k, v in after.items())  # frozen: untouched
+
+
+def test_nav_defaults_are_the_papers():
+    from mmds.finetune.config import agent_config, resolved
+
+    cfg = resolved(EvalConfig(env="nav:pointgoal", encoder="got"))
+    assert cfg.size == (128, 160) and cfg.cameras == ("head",) and cfg.frame_stack == 1
+    assert cfg.eval_episodes == 50 and cfg.eval_every == 15_000  # §3.6: 50 greedy rollouts, ~ every 50 episodes
+    a = agent_config(cfg)
+    assert (a.lr, a.discount, a.replay_size, a.critic_tau, a.grad_clip) == (1e-3, 0.999, 20_000, 0.005, 1.0)
+    assert a.target_update_every == 1 and a.shift_pad == 0  # Table 1; the augmentation is GoT's RGB noise
+    dmc = resolved(EvalConfig(env="dmc:cartpole-swingup"))
+    assert dmc.size == 84 and dmc.eval_every == 10_000 and dmc.frame_stack == 3 and agent_config(dmc).discount == 0.99

@@ -238,10 +238,10 @@ def test_kill_9_then_resume_gives_the_uninterrupted_result(data, tmp_path):
     args = ["pretrain", "a2c", "--data", str(data), "--encoder", "conv4", "--batch-size", "8", "--frame-stack", "1",
             "--checkpoint-every", "1", "--option", "queue_size=16", "--option", "updates_per_batch=1"]
     straight = tmp_path / "straight"
-    subprocess.run([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "120", "--out", str(straight)],
+    subprocess.run([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "40", "--out", str(straight)],
                    check=True, capture_output=True)
     killed = tmp_path / "killed"
-    p = subprocess.Popen([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "120", "--out", str(killed)],
+    p = subprocess.Popen([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "40", "--out", str(killed)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not (killed / "checkpoint.pt").exists():
@@ -250,8 +250,8 @@ def test_kill_9_then_resume_gives_the_uninterrupted_result(data, tmp_path):
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     step = torch.load(killed / "checkpoint.pt", weights_only=False)["step"]
-    assert 1 <= step < 120 and not (killed / "encoder").exists()
-    r = subprocess.run([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "120", "--out", str(killed),
+    assert 1 <= step < 40 and not (killed / "encoder").exists()
+    r = subprocess.run([sys.executable, "-m", "mmds.cli.app", *args, "--steps", "40", "--out", str(killed),
                         "--resume"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     a, b = encoders.load(straight / "encoder"), encoders.load(killed / "encoder")
