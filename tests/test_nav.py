@@ -226,3 +226,25 @@ def test_nav_options_round_trip_in_describe():
     d = env.describe()
     assert d["task_options"]["collision"] == "count" and d["task_options"]["arena"] == "10x6"
     assert dataclasses.asdict(env.options) == d["task_options"]
+
+
+def test_new_errors_name_the_problem_and_the_fix(tmp_path):
+    from mmds.finetune import EvalConfig, evaluate
+    from mmds.finetune.observe import resolve
+
+    env = _env(seed=0, max_steps=1)
+    env.reset(seed=0)
+    env.step(np.array([0.0, 0.0]))
+    with pytest.raises(MmdsError, match="call reset"):
+        env.step(np.array([0.0, 0.0]))
+    with pytest.raises(MmdsError, match="use --encoder got"):
+        resolve("scratch", ("gray", "depth"), ("head",), (64, 80), 1, 5.0, 0)
+    with pytest.raises(MmdsError, match="rgb or gray, not both"):
+        resolve("got", ("rgb", "gray"), ("head",), (64, 80), 1, 5.0, 0)
+    with pytest.raises(MmdsError, match="--encoder-option for got"):
+        resolve("got", ("rgb",), ("head",), (64, 80), 1, 5.0, 0, encoder_options={"depthwise": 3})
+    with pytest.raises(MmdsError, match="use --algo ppo"):
+        evaluate(EvalConfig(env="nav:pointgoal", encoder="state", frames=8, seeds=1, out=str(tmp_path / "r"),
+                            env_options={"actions": "discrete"}))
+    with pytest.raises(MmdsError, match="--fusion"):
+        evaluate(EvalConfig(env="nav:pointgoal", encoder="got", fusion="middle", out=str(tmp_path / "f")))
