@@ -145,7 +145,17 @@ def collect(
     condition: Annotated[str, typer.Option(help="normal, midnight, dazzling, noisy, occlusion (or a+b).")] = "normal",
     seed: Annotated[int, typer.Option(help="Base seed: episode i uses seed + i.")] = 0,
     format: Annotated[str, typer.Option("--format", help="lerobot, mcap or lerobot,mcap.")] = "lerobot",
-    workers: Annotated[int, typer.Option(help="Worker processes (one renderer each).")] = 1,
+    workers: Annotated[int, typer.Option(help="Worker processes (one renderer each); Ray actors with --backend ray.")]
+    = 1,
+    backend: Annotated[str, typer.Option(help="local (this machine's processes) or ray (a Ray cluster; the "
+                                         "ray extra).")] = "local",
+    ray_address: Annotated[str, typer.Option("--ray-address", help="ray: auto (the cluster `ray start` left here, or "
+                                             "RAY_ADDRESS), HOST:PORT, or empty for a private local Ray.")] = "",
+    ray_num_cpus: Annotated[float, typer.Option("--ray-num-cpus", help="ray: CPUs per worker.")] = 1.0,
+    ray_num_gpus: Annotated[float, typer.Option("--ray-num-gpus", help="ray: GPUs per worker (EGL rendering on "
+                                                "it).")] = 0.0,
+    ray_staging: Annotated[str, typer.Option("--ray-staging", help="ray: auto, shared (--out on every node) or "
+                                             "object-store (episodes return to the driver).")] = "auto",
     out_dir: Annotated[str, typer.Option("--out", help="Output dataset folder (new, or with --resume).")]
     = "data/cartpole",
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted collection in --out.")] = False,
@@ -170,7 +180,9 @@ def collect(
               "episodes": episodes, "max_steps": max_steps, "policy": policy, "noise": noise,
               "condition": condition, "seed": seed, "format": csv(format), "workers": workers, "out": out_dir,
               "resume": resume, "profile": profile, "events": events, "event_tensor": event_tensor,
-              "codec": codec, "rgb_storage": rgb_storage, "writer": writer}
+              "codec": codec, "rgb_storage": rgb_storage, "writer": writer, "backend": backend,
+              "ray_address": ray_address, "ray_num_cpus": ray_num_cpus, "ray_num_gpus": ray_num_gpus,
+              "ray_staging": ray_staging}
     cfg = CollectConfig(**values)
     with LazyBar(cfg.episodes * cfg.max_steps, "frames", "collecting", console, rate=True) as advance:
         summary = run_collect(cfg, progress=advance)

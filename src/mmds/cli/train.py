@@ -202,6 +202,11 @@ def report(
     r = run_report(runs, out_dir, reps=reps)
     if as_json:
         return emit(r)
+    print_report(r)
+
+
+def print_report(r: dict) -> None:
+    """The report's table and where its files are."""
     from mmds.finetune.report import NAV_COLUMNS
 
     nav = [k for k in NAV_COLUMNS if any(f"{k}_mean" in row for row in r["rows"])]

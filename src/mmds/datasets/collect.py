@@ -70,6 +70,11 @@ class CollectConfig:
     event_subframes: bool = False
     occlusion: float | None = None
     env_options: dict = field(default_factory=dict)  # task options (nav: layouts, collision, actions, ...)
+    backend: str = "local"  # local (processes on this machine) or ray (mmds.datasets.ray_collect)
+    ray_address: str = ""  # ray: auto, HOST:PORT, or empty for a private local Ray
+    ray_num_cpus: float = 1.0  # ray: CPUs per recorder actor
+    ray_num_gpus: float = 0.0  # ray: GPUs per recorder actor (EGL rendering on it)
+    ray_staging: str = "auto"  # ray: auto | shared (DIR on every node) | object-store
     extra: dict = field(default_factory=dict)
 
     def validate(self) -> CollectConfig:
@@ -77,6 +82,18 @@ class CollectConfig:
             raise MmdsError("--episodes and --max-steps must be at least 1")
         if self.workers < 1:
             raise MmdsError(f"--workers must be at least 1, got {self.workers}")
+        from mmds.cluster import check_backend
+
+        check_backend(self.backend)
+        if self.backend == "ray":
+            from mmds.cluster import require_ray
+            from mmds.datasets.ray_collect import STAGING
+
+            require_ray()
+            if self.ray_staging not in STAGING:
+                raise MmdsError(f"unknown --ray-staging {self.ray_staging!r}: choose auto, shared or object-store")
+            if self.ray_num_cpus < 0 or self.ray_num_gpus < 0:
+                raise MmdsError("--ray-num-cpus and --ray-num-gpus must be at least 0")
         if self.codec not in lerobot_io.CODECS:
             raise MmdsError(f"unknown video codec {self.codec!r}: choose one of {', '.join(lerobot_io.CODECS)}")
         if self.rgb_storage not in RGB_STORAGE:
@@ -334,7 +351,8 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
     """Record ``cfg.episodes`` episodes into ``cfg.out`` (resuming if asked); returns the summary."""
     cfg.validate()
     _software_render_threads()
-    _warm_imports(cfg)
+    if cfg.backend == "local":
+        _warm_imports(cfg)  # Ray's workers import for themselves
     root = Path(cfg.out)
     t0 = time.perf_counter()
     probe = _make_env(cfg)  # validates every env option before anything touches the disk
@@ -352,7 +370,7 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
     """The locked part of :func:`collect`: prepare the folder, record, commit, summarise."""
     todo = _prepare(cfg, root)
     meta = _dataset_meta(cfg, probe)
-    single = cfg.workers == 1 or len(todo) == 1
+    single = cfg.backend == "local" and (cfg.workers == 1 or len(todo) == 1)
     if not single:
         probe.close()
     try:
@@ -369,6 +387,10 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
             rec = EpisodeRecorder(cfg, root, env=probe)
             for i in todo:
                 on_episode(rec.record(i, progress))
+        elif todo and cfg.backend == "ray":
+            from mmds.datasets.ray_collect import run_ray
+
+            run_ray(cfg, root, todo, progress, on_episode)
         elif todo:
             _run_parallel(cfg, root, todo, progress, on_episode)
         layout.commit(root, meta, "lerobot" in cfg.format, upto=cfg.episodes)

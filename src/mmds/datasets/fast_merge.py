@@ -107,5 +107,6 @@ def merge_episodes(base: Path | None, sources: list[Path], out: Path) -> None:
     shutil.copy2(first / "meta" / "tasks.parquet", out / "meta" / "tasks.parquet")
     info.update(total_episodes=n_ep, total_frames=n_frames, splits={"train": f"0:{n_ep}"})
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=4))
-    write_stats(aggregate_stats([s for s in stats if s]), out)
+    agg = aggregate_stats([s for s in stats if s])  # keys from a set: sorted, so equal datasets are equal bytes
+    write_stats({k: agg[k] for k in sorted(agg)}, out)
     assert pc.max(episodes.column("episode_index")).as_py() == n_ep - 1

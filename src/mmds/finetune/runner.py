@@ -29,6 +29,18 @@ from mmds.finetune.records import label, load_curves, plot_curves, summarise  # 
 
 def evaluate(cfg: EvalConfig, progress=None) -> dict:
     """All seeds of one configuration; returns RUN/summary.json's content."""
+    cfg, seeds = prepare_run(cfg)
+    t0 = time.perf_counter()
+    if cfg.parallel > 1 and len(seeds) > 1:
+        results = _parallel(cfg, seeds, progress)
+    else:
+        results = [run_seed(cfg, s, Path(cfg.out) / f"seed_{s}", progress) for s in seeds]
+    return finish_run(cfg, results, time.perf_counter() - t0)
+
+
+def prepare_run(cfg: EvalConfig) -> tuple[EvalConfig, list[int]]:
+    """Check ``cfg``, claim its run folder (``config.json``) and return the resolved config and its seeds.
+    Every mistake visible before training is raised here, before anything is written."""
     from mmds.datasets.layout import write_json_atomic
     from mmds.versions import versions
 
@@ -52,15 +64,16 @@ def evaluate(cfg: EvalConfig, progress=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", {"config": cfg.to_dict(), "agent": dataclasses.asdict(agent_config(cfg)),
                                             "versions": versions(), "command": sys.argv})
-    seeds = list(range(cfg.seed, cfg.seed + cfg.seeds))
-    t0 = time.perf_counter()
-    if cfg.parallel > 1 and len(seeds) > 1:
-        results = _parallel(cfg, seeds, progress)
-    else:
-        results = [run_seed(cfg, s, out / f"seed_{s}", progress) for s in seeds]
-    summary = summarise(cfg, results, time.perf_counter() - t0)
-    write_json_atomic(out / "summary.json", summary)
-    plot_curves([out], out / "curves.png")
+    return cfg, list(range(cfg.seed, cfg.seed + cfg.seeds))
+
+
+def finish_run(cfg: EvalConfig, results: list[dict], seconds: float) -> dict:
+    """RUN/summary.json and RUN/curves.png over the seeds' results; returns the summary."""
+    from mmds.datasets.layout import write_json_atomic
+
+    summary = summarise(cfg, results, seconds)
+    write_json_atomic(Path(cfg.out) / "summary.json", summary)
+    plot_curves([Path(cfg.out)], Path(cfg.out) / "curves.png")
     return summary
 
 

@@ -1,0 +1,301 @@
+"""``mmds sweep``: run a sweep's jobs on this machine or as Ray tasks, resumably, then report.
+
+Stages run in order, each a set of independent jobs: datasets (``mmds collect``), pretraining
+(``mmds pretrain``, then ``mmds probe`` where asked), evaluation seeds (one job per (run, seed),
+``mmds eval``'s own code). The driver claims every run folder first (``config.json``, the checks
+of ``mmds eval``), skips what is finished (a dataset with all its episodes, an encoder with its
+summary, a seed whose ``summary.json`` reached the run's frames), writes each run's
+``summary.json`` and ``curves.png`` when its seeds are done and ends with ``mmds report`` over
+every finished run in ``OUT/report``. A job resumes from its checkpoints: re-submitting a sweep
+continues it; a Ray task whose node is lost is re-run (``max_retries``) and resumes the same way.
+
+Layout::
+
+    OUT/sweep.json                  the file as run (after --set), command, versions, every job's outcome
+    OUT/datasets/NAME/              OUT/pretrain/NAME/   OUT/runs/NAME/ (as `mmds eval --out`)
+    OUT/report/                     report.md / .csv / .json and curves of every finished run
+
+With ``--backend ray``, OUT must be on a filesystem every node mounts (checked by each task).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import secrets
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.sweep.spec import Job, Sweep
+
+#: re-runs of a job whose worker or node was lost (its checkpoints make a re-run a resume)
+RETRIES = 3
+_TOKEN = "sweep-driver"
+
+
+# ---- what each job does (in this process, a spawned process or a Ray worker) ----------------------
+def run_job(job: Job, progress: Callable[[int], None] | None = None) -> dict:
+    """Do ``job``; returns its summary (resuming from whatever it left before)."""
+    cfg = job.config
+    if job.kind == "dataset":
+        import dataclasses
+
+        from mmds.datasets.collect import collect
+
+        return collect(dataclasses.replace(cfg, resume=Path(cfg.out).exists()), progress=progress)
+    if job.kind == "pretrain":
+        import dataclasses
+
+        from mmds.pretrain import pretrain
+
+        out = Path(cfg.out)
+        s = json.loads((out / "summary.json").read_text()) if _pretrained(out) else \
+            pretrain(dataclasses.replace(cfg, resume=out.exists() and any(out.iterdir())), progress=progress)
+        if job.probe and not (out / "probe.json").is_file():
+            from mmds.pretrain.probe import probe
+
+            s["probe"] = probe(out / "encoder", job.probe, out=out / "probe.json")
+        return s
+    from mmds.finetune.runner import run_seed
+
+    return run_seed(cfg, job.seed, Path(cfg.out) / f"seed_{job.seed}", progress)
+
+
+def _pretrained(out: Path) -> bool:
+    return (out / "encoder" / "encoder.json").is_file() and (out / "summary.json").is_file()
+
+
+def is_done(job: Job) -> bool:
+    cfg = job.config
+    if job.kind == "dataset":
+        from mmds.datasets.layout import committed_episodes
+
+        return len(committed_episodes(Path(cfg.out))) >= cfg.episodes
+    if job.kind == "pretrain":
+        return _pretrained(Path(cfg.out)) and (not job.probe or (Path(cfg.out) / "probe.json").is_file())
+    s = Path(cfg.out) / f"seed_{job.seed}" / "summary.json"
+    return s.is_file() and json.loads(s.read_text()).get("frames", 0) >= cfg.frames
+
+
+def _units(job: Job) -> int:
+    cfg = job.config
+    return {"dataset": lambda: cfg.episodes * cfg.max_steps, "pretrain": lambda: cfg.steps,
+            "seed": lambda: cfg.frames}[job.kind]()
+
+
+def _threads(cpus: float) -> None:
+    import torch
+
+    torch.set_num_threads(max(1, int(cpus)))
+
+
+def _local_entry(job: Job, threads: int, queue) -> dict:
+    """A spawned process's job (``--parallel N``): progress through the manager queue."""
+    from mmds.perf import tune_malloc
+
+    tune_malloc()
+    _threads(threads)
+    t = time.perf_counter()
+    return {"result": run_job(job, progress=queue.put), "seconds": time.perf_counter() - t}
+
+
+def _ray_entry(job: Job, out: str, token: str, counter: str) -> dict:
+    """A Ray task: check that OUT is the driver's, then run the job with its CPUs' threads."""
+    import ray
+
+    from mmds.cluster import Throttled, worker_environment
+
+    marker = Path(out) / ".mmds" / _TOKEN
+    if not (marker.is_file() and marker.read_text() == token):
+        raise MmdsRuntimeError(f"{out} is not visible on node {os.uname().nodename}: put the sweep's --out on a "
+                               "filesystem every node mounts")
+    worker_environment(job.gpus)
+    _threads(job.cpus)
+    progress = Throttled(ray.get_actor(counter))
+    t = time.perf_counter()
+    try:
+        return {"result": run_job(job, progress=progress), "seconds": time.perf_counter() - t}
+    finally:
+        progress.flush()
+
+
+# ---- backends: run a list of jobs, return {key: outcome} ---------------------------------------
+class Local:
+    """This machine: in this process, or ``parallel`` spawned processes (no GL context inherited)."""
+
+    def __init__(self, parallel: int = 1):
+        self.parallel = parallel
+
+    def run(self, jobs: list[Job], progress) -> dict[str, dict]:
+        if self.parallel <= 1 or len(jobs) <= 1:
+            outcomes = {}
+            for job in jobs:
+                t = time.perf_counter()
+                try:
+                    outcomes[job.key] = {"result": run_job(job, progress), "seconds": time.perf_counter() - t}
+                except MmdsError as exc:
+                    outcomes[job.key] = {"error": str(exc)}
+            return outcomes
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = mp.get_context("spawn")
+        threads = max(1, (os.cpu_count() or 1) // self.parallel)
+        with ctx.Manager() as manager:
+            queue = manager.Queue()
+            with ProcessPoolExecutor(min(self.parallel, len(jobs)), mp_context=ctx) as pool:
+                futs = {pool.submit(_local_entry, j, threads, queue): j for j in jobs}
+                while not all(f.done() for f in futs):
+                    with contextlib.suppress(Exception):  # queue.Empty through the manager proxy
+                        n = queue.get(timeout=0.2)
+                        if progress:
+                            progress(n)
+                return {j.key: _outcome(f.result) for f, j in futs.items()}
+
+
+class RayBackend:
+    """Ray tasks with each job's CPUs / GPUs; a task lost with its node is re-run (``RETRIES``)."""
+
+    def __init__(self, ray, out: Path):
+        from mmds.cluster import counter
+
+        self.ray, self.out, self.token = ray, out, secrets.token_hex(16)
+        from mmds.datasets.layout import write_bytes_atomic
+
+        write_bytes_atomic(out / ".mmds" / _TOKEN, self.token.encode())
+        self.counter_name = f"mmds-sweep-{self.token}"
+        self.counter = counter(self.counter_name)
+        self.fn = ray.remote(max_retries=RETRIES)(_ray_entry)
+
+    def run(self, jobs: list[Job], progress) -> dict[str, dict]:
+        from mmds.cluster import drain
+
+        ray = self.ray
+        refs = {self.fn.options(num_cpus=j.cpus, num_gpus=j.gpus, name=j.key)
+                .remote(j, str(self.out), self.token, self.counter_name): j for j in jobs}
+        outcomes = {}
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
+            drain(self.counter, progress)
+            for ref in done:
+                outcomes[refs.pop(ref).key] = _outcome(lambda r=ref: ray.get(r))
+        drain(self.counter, progress)
+        return outcomes
+
+
+def _outcome(get) -> dict:
+    try:
+        return get()
+    except MmdsError as exc:
+        return {"error": str(exc)}
+    except Exception as exc:  # noqa: BLE001 - a Ray task error wraps the job's own exception
+        inner = getattr(exc, "cause", None)
+        if isinstance(inner, MmdsError):
+            return {"error": str(inner)}
+        what = inner if inner is not None else exc
+        return {"error": f"{type(what).__name__}: {str(what).strip().splitlines()[-1] if str(what).strip() else ''}"}
+
+
+# ---- the sweep ---------------------------------------------------------------------------------
+def run_sweep(sw: Sweep, backend: str = "local", ray_address: str = "", parallel: int = 1, bars=None) -> dict:
+    """Run every stage of ``sw``; returns (and writes) ``OUT/sweep.json``'s content."""
+    from mmds.cluster import check_backend
+
+    check_backend(backend)
+    if parallel < 1:
+        raise MmdsError(f"--parallel must be at least 1, got {parallel}")
+    sw.out.mkdir(parents=True, exist_ok=True)
+    from mmds.datasets.writelock import dataset_writer
+
+    with dataset_writer(sw.out, "mmds sweep"):
+        if backend == "ray":
+            from mmds.cluster import connected
+
+            with connected(ray_address) as ray:
+                return _stages(sw, RayBackend(ray, sw.out), backend, bars)
+        return _stages(sw, Local(parallel), backend, bars)
+
+
+def _stage(name: str, jobs: list[Job], runner, record: dict, bars, unit: str) -> dict[str, dict]:
+    todo, outcomes = [], {}
+    for job in jobs:
+        if is_done(job):
+            record[job.key] = {"status": "skipped (finished before)"}
+        else:
+            todo.append(job)
+    if todo:
+        bar = bars(name, sum(_units(j) for j in todo), unit) if bars else contextlib.nullcontext(None)
+        with bar as advance:
+            outcomes = runner.run(todo, advance)
+    for key, o in outcomes.items():
+        record[key] = {"status": "failed", "error": o["error"]} if "error" in o else \
+            {"status": "done", "seconds": round(o["seconds"], 1)}
+    return outcomes
+
+
+def _stages(sw: Sweep, runner, backend: str, bars) -> dict:
+    from mmds.datasets.layout import write_json_atomic
+    from mmds.versions import versions
+
+    t0 = time.perf_counter()
+    jobs: dict = {}
+    record = {"format": "mmds-sweep/1", "sweep": sw.resolved, "backend": backend, "command": sys.argv,
+              "versions": versions(), "jobs": jobs}
+    _stage("collecting", sw.datasets, runner, jobs, bars, "frames")
+    ok_data = {j.config.out for j in sw.datasets if jobs[j.key]["status"] != "failed"}
+    pre = [j for j in sw.pretrain if _needs(j.config.data, sw, ok_data, jobs, j.key)]
+    _stage("pretraining", pre, runner, jobs, bars, "steps")
+    ok_enc = {str(Path(j.config.out) / "encoder") for j in sw.pretrain if jobs.get(j.key, {}).get("status")
+              not in ("failed", None)}
+    seeds, runs = [], {}
+    for name, (cfg, cpus, gpus) in sw.runs.items():
+        key = f"run:{name}"
+        if cfg.encoder.startswith(str(sw.out / "pretrain")) and cfg.encoder not in ok_enc:
+            jobs[key] = {"status": "failed", "error": f"its encoder {cfg.encoder} was not pretrained"}
+            continue
+        try:
+            from mmds.finetune.runner import prepare_run
+
+            cfg, run_seeds = prepare_run(cfg)
+        except MmdsError as exc:
+            jobs[key] = {"status": "failed", "error": str(exc)}
+            continue
+        runs[name] = (cfg, [Job("seed", name, cfg, cpus, gpus, seed=s) for s in run_seeds])
+        seeds += runs[name][1]
+    _stage("evaluating", seeds, runner, jobs, bars, "frames")
+    finished = []
+    for name, (cfg, sj) in runs.items():
+        if any(jobs[j.key]["status"] == "failed" for j in sj):
+            jobs[f"run:{name}"] = {"status": "failed", "error": "a seed failed"}
+            continue
+        from mmds.finetune.runner import finish_run
+
+        results = [json.loads((Path(cfg.out) / f"seed_{j.seed}" / "summary.json").read_text()) for j in sj]
+        finish_run(cfg, results, sum(jobs[j.key].get("seconds", 0) for j in sj))
+        jobs[f"run:{name}"] = {"status": "done", "folder": cfg.out}
+        finished.append(Path(cfg.out))
+    if finished:
+        from mmds.finetune.report import report
+
+        record["report"] = report(finished, sw.out / "report")
+    failed = {k: v["error"] for k, v in jobs.items() if v["status"] == "failed"}
+    record.update(seconds=round(time.perf_counter() - t0, 1), failed=failed, runs=[str(p) for p in finished])
+    write_json_atomic(sw.out / "sweep.json", record)
+    if failed:
+        key, err = next(iter(failed.items()))
+        raise MmdsRuntimeError(f"{len(failed)} of {len(jobs)} sweep jobs failed, first {key}: {err} (the rest "
+                               f"finished; see {sw.out / 'sweep.json'}; run the sweep again to retry them)")
+    return record
+
+
+def _needs(data: str, sw: Sweep, ok: set[str], jobs: dict, key: str) -> bool:
+    """A pretraining job runs only if its dataset (when the sweep makes it) was made."""
+    made = {j.config.out for j in sw.datasets}
+    if data in made and data not in ok:
+        jobs[key] = {"status": "failed", "error": f"its dataset {data} was not made"}
+        return False
+    return True
