@@ -41,8 +41,15 @@ def check_backend(backend: str) -> None:
         raise MmdsError(f"unknown --backend {backend!r}: choose local or ray")
 
 
+def check_address(address: str) -> None:
+    """Refuse a malformed ``--ray-address``, or a ``HOST:PORT`` that does not accept a TCP connection
+    within 5 s (before anything is written)."""
+    address = address or os.environ.get("RAY_ADDRESS", "")
+    if address and address != "auto":
+        _probe(address.removeprefix("ray://"))
+
+
 def _probe(address: str) -> None:
-    """Refuse a ``HOST:PORT`` that does not accept a TCP connection within 5 s."""
     host, sep, port = address.rpartition(":")
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise MmdsError(f"--ray-address {address!r}: give auto or HOST:PORT (the head's port, e.g. 127.0.0.1:6379)")
@@ -67,14 +74,13 @@ def connected(address: str = "", local_cpus: int | None = None) -> Iterator:
         return
     kw: dict = {"logging_level": logging.ERROR, "log_to_driver": False}
     os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "fatal")  # Ray's C++ warnings on stderr (e.g. no internet)
+    check_address(address)
     address = address or os.environ.get("RAY_ADDRESS", "")
-    if address and address != "auto":
-        _probe(address.removeprefix("ray://"))
+    if address:
         kw["address"] = address
-    elif address == "auto":
-        kw["address"] = "auto"
     else:
         kw.update(num_cpus=local_cpus, include_dashboard=False)
+    _cluster_messages_to_stderr()
     try:
         with _quiet_stderr():
             ray.init(**kw)
@@ -90,6 +96,24 @@ def connected(address: str = "", local_cpus: int | None = None) -> Iterator:
         yield ray
     finally:
         ray.shutdown()
+
+
+def _cluster_messages_to_stderr() -> None:
+    """Ray's driver prints the cluster's error messages (a node died, with its last log lines) on
+    stdout, where they would break ``--json``: they go to stderr with ``MMDS_DEBUG``, else nowhere
+    (the command's own summary says what happened). Ray 2.61's ``_private.worker.print_to_stdstream``."""
+    from ray._private import worker
+
+    original = getattr(worker, "print_to_stdstream", None)
+    if original is None or getattr(original, "mmds", False):
+        return
+
+    def to_stderr(data, ignore_prefix: bool):
+        if os.environ.get("MMDS_DEBUG"):
+            original(dict(data, is_err=True), ignore_prefix)
+
+    to_stderr.mmds = True
+    worker.print_to_stdstream = to_stderr
 
 
 @contextlib.contextmanager
@@ -113,10 +137,14 @@ def _quiet_stderr() -> Iterator[None]:
 
 
 def counter(name: str):
-    """A progress counter actor (no CPU) called ``name``: workers ``add``, the driver ``take``s."""
+    """A progress counter actor (no CPU) called ``name`` on the driver's node (it lives as long as the
+    driver does, whichever worker node is lost): workers ``add``, the driver ``take``s."""
     ray = require_ray()
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    @ray.remote(num_cpus=0)
+    here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=True)
+
+    @ray.remote(num_cpus=0, max_restarts=-1, scheduling_strategy=here)
     class _Counter:
         def __init__(self):
             self.n = 0
@@ -144,7 +172,8 @@ class Throttled:
 
     def flush(self) -> None:
         if self.pending and self.actor is not None:
-            self.actor.add.remote(self.pending)
+            with contextlib.suppress(Exception):  # the driver's counter gone: progress is only shown
+                self.actor.add.remote(self.pending)
         self.pending, self.last = 0, time.monotonic()
 
 
@@ -153,7 +182,10 @@ def drain(counter_actor, progress: Callable[[int], None] | None) -> None:
     if progress is None or counter_actor is None:
         return
     ray = require_ray()
-    n = ray.get(counter_actor.take.remote())
+    try:
+        n = ray.get(counter_actor.take.remote(), timeout=10)
+    except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+        return  # a lost count only slows the bar; the work itself is unaffected
     if n:
         progress(n)
 

@@ -190,7 +190,8 @@ def collect(
         return emit(summary)
     out.print(f"[bold green]collected[/] {summary['new_episodes']} new episodes ({summary['episodes']} in all), "
               f"{summary['frames']} frames, {summary['bytes'] / 2**20:.1f} MiB, {summary['seconds']:.1f} s "
-              f"-> {', '.join(summary['formats'])}")
+              f"-> {', '.join(summary['formats'])}" + (f" (on {summary['ray_nodes']} Ray nodes)"
+                                                       if summary.get("ray_nodes") else ""))
     out.print(f"dataset: {summary['out']}")
 
 

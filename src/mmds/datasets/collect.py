@@ -94,6 +94,9 @@ class CollectConfig:
                 raise MmdsError(f"unknown --ray-staging {self.ray_staging!r}: choose auto, shared or object-store")
             if self.ray_num_cpus < 0 or self.ray_num_gpus < 0:
                 raise MmdsError("--ray-num-cpus and --ray-num-gpus must be at least 0")
+            from mmds.cluster import check_address
+
+            check_address(self.ray_address)
         if self.codec not in lerobot_io.CODECS:
             raise MmdsError(f"unknown video codec {self.codec!r}: choose one of {', '.join(lerobot_io.CODECS)}")
         if self.rgb_storage not in RGB_STORAGE:
@@ -377,7 +380,7 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
         layout.staging_dir(root).mkdir(parents=True, exist_ok=True)
         layout.write_json_atomic(layout.state_dir(root) / "collect.json",
                                  {"config": cfg.to_dict(), "command": sys.argv, "versions": meta["versions"]})
-        frames = 0
+        frames, nodes = 0, None
 
         def on_episode(record):
             nonlocal frames
@@ -390,7 +393,7 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
         elif todo and cfg.backend == "ray":
             from mmds.datasets.ray_collect import run_ray
 
-            run_ray(cfg, root, todo, progress, on_episode)
+            nodes = run_ray(cfg, root, todo, progress, on_episode)
         elif todo:
             _run_parallel(cfg, root, todo, progress, on_episode)
         layout.commit(root, meta, "lerobot" in cfg.format, upto=cfg.episodes)
@@ -404,4 +407,4 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
     return {"out": str(root.resolve()), "episodes": len(episodes), "new_episodes": len(todo),
             "frames": sum(e["frames"] for e in episodes), "new_frames": frames,
             "bytes": lerobot_io.dir_size(root), "seconds": round(time.perf_counter() - t0, 2),
-            "formats": list(cfg.format)}
+            "formats": list(cfg.format), **({"ray_nodes": nodes} if nodes else {})}

@@ -61,12 +61,13 @@ def _recorder_class(ray):
                 record = self.rec.record(index, progress=self.progress)
             finally:
                 self.progress.flush()
+            node = ray.get_runtime_context().get_node_id()
             if self.shared:
-                return {"record": record}
+                return {"record": record, "node": node}
             folder = layout.staging_dir(self.root) / layout.episode_name(index)
             files = [(str(p.relative_to(folder)), p.read_bytes()) for p in sorted(folder.rglob("*")) if p.is_file()]
             shutil.rmtree(folder, ignore_errors=True)
-            return {"record": record, "files": files}
+            return {"record": record, "node": node, "files": files}
 
         def close(self) -> None:
             self.rec.env.close()
@@ -81,7 +82,7 @@ def _safe_relative(rel: object) -> Path:
     if not isinstance(rel, str) or not rel or "\\" in rel or "\x00" in rel:
         raise MmdsRuntimeError(f"a Ray worker returned a bad file name {rel!r}")
     parts = Path(rel).parts
-    if Path(rel).is_absolute() or any(p in ("", ".", "..") for p in parts) or len(parts) > 8:
+    if not parts or Path(rel).is_absolute() or any(p in ("", ".", "..") for p in parts) or len(parts) > 8:
         raise MmdsRuntimeError(f"a Ray worker returned a file name outside its episode: {rel!r}")
     return Path(*parts)
 
@@ -95,22 +96,27 @@ def write_returned(root: Path, index: int, files: list) -> None:
             sum(len(b) for _, b in files if isinstance(b, bytes)) > _MAX_BYTES:
         raise MmdsRuntimeError(f"a Ray worker returned an implausible episode {index}")
     shutil.rmtree(partial, ignore_errors=True)
-    for rel, data in files:
-        path = partial / _safe_relative(rel)
-        if not isinstance(data, bytes):
-            raise MmdsRuntimeError(f"a Ray worker returned non-bytes for {rel!r}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
-    if not (partial / "episode.json").is_file():
-        raise MmdsRuntimeError(f"a Ray worker returned episode {index} without its episode.json")
+    try:
+        for rel, data in files:
+            path = partial / _safe_relative(rel)
+            if not isinstance(data, bytes):
+                raise MmdsRuntimeError(f"a Ray worker returned non-bytes for {rel!r}")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
+        if not (partial / "episode.json").is_file():
+            raise MmdsRuntimeError(f"a Ray worker returned episode {index} without its episode.json")
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
     lerobot_io.fsync_tree(partial)
     os.replace(partial, final)
     layout.fsync_dir(final.parent)
 
 
 def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | None,
-            on_episode: Callable[[dict], None]) -> None:
-    """Record ``todo`` on ``cfg.workers`` Ray actors; every episode ends staged under ``root``."""
+            on_episode: Callable[[dict], None]) -> int:
+    """Record ``todo`` on ``cfg.workers`` Ray actors; every episode ends staged under ``root``.
+    Returns the number of Ray nodes that recorded episodes."""
     from mmds.cluster import connected, counter, drain
 
     token = secrets.token_hex(16)
@@ -125,7 +131,7 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
         actors = [Recorder.options(num_cpus=cfg.ray_num_cpus, num_gpus=cfg.ray_num_gpus, scheduling_strategy="SPREAD")
                   .remote(cfg.to_dict(), str(root.resolve()), token, cfg.ray_staging, progress_name, cfg.ray_num_gpus)
                   for _ in range(n)]
-        pending, queue = {}, list(todo)
+        pending, queue, nodes = {}, list(todo), set()
         try:
             for a in actors:  # two episodes in flight per actor: no idle gap between episodes
                 for _ in range(2):
@@ -147,6 +153,7 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
                     if "files" in result:
                         write_returned(root, index, result["files"])
                     on_episode(result["record"])
+                    nodes.add(result["node"])
                     if queue:
                         i = queue.pop(0)
                         pending[actor.record.remote(i)] = (actor, i)
@@ -154,6 +161,7 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
             for a in actors:
                 with contextlib.suppress(Exception):
                     ray.get(a.close.remote(), timeout=30)
+            return len(nodes)
         finally:
             for a in actors:
                 with contextlib.suppress(Exception):

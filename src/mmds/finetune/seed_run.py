@@ -241,6 +241,8 @@ class SeedRun:
         rows = read_jsonl(self.folder / "metrics.jsonl")
         if not rows or rows[-1]["frame"] != self.cfg.frames:  # not already done before an interruption
             self.evaluate(self.cfg.frames)
+        while self.next_eval <= self.cfg.frames:  # continued to more --frames: this point is not evaluated again
+            self.next_eval += self.cfg.eval_every
 
     def log(self, name: str, row: dict) -> None:
         with open(self.folder / name, "a") as fh:

@@ -208,6 +208,11 @@ def run_sweep(sw: Sweep, backend: str = "local", ray_address: str = "", parallel
     check_backend(backend)
     if parallel < 1:
         raise MmdsError(f"--parallel must be at least 1, got {parallel}")
+    if backend == "ray":
+        from mmds.cluster import check_address, require_ray
+
+        require_ray()
+        check_address(ray_address)
     sw.out.mkdir(parents=True, exist_ok=True)
     from mmds.datasets.writelock import dataset_writer
 

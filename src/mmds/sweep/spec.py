@@ -168,7 +168,14 @@ def _fields(cls, opts: dict, where: str, owned: set[str]) -> dict:
     out = {}
     for k, v in opts.items():
         kind = str(known[k].type)
-        if "tuple" in kind and isinstance(v, str):
+        if k == "size" and isinstance(v, str):
+            from mmds.cli.common import image_size
+
+            h, w = image_size(v)
+            v = h if h == w else (h, w)
+        elif k == "size" and isinstance(v, list):
+            v = tuple(v)
+        elif "tuple" in kind and isinstance(v, str):
             v = tuple(x.strip() for x in v.split(",") if x.strip())
         elif "tuple" in kind and isinstance(v, list):
             v = tuple(v)
@@ -176,13 +183,6 @@ def _fields(cls, opts: dict, where: str, owned: set[str]) -> dict:
             from mmds.cli.common import frames
 
             v = frames(v)
-        elif k == "size" and isinstance(v, str):
-            from mmds.cli.common import image_size
-
-            h, w = image_size(v)
-            v = h if h == w else (h, w)
-        elif k == "size" and isinstance(v, list):
-            v = tuple(v)
         out[k] = v
     return out
 
