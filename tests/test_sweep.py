@@ -63,12 +63,17 @@ def test_grid_names_set_overrides_and_cli_errors(tmp_path):
         assert "Traceback" not in r.stderr and not (tmp_path / "x").exists()
 
 
-@pytest.mark.parametrize("name", sorted(p.name for p in (REPO / "experiments").glob("*.yaml")))
-def test_every_experiment_file_is_a_valid_sweep(name, tmp_path):
-    r = _mmds("sweep", str(REPO / "experiments" / name), "--out", str(tmp_path / "o"), "--dry-run", "--json")
+def test_every_experiment_file_is_a_valid_sweep(tmp_path):
+    files = sorted((REPO / "experiments").glob("*.yaml"))
+    assert len(files) >= 6
+    for f in files:
+        sw = load(f, out=str(tmp_path / f.stem))
+        assert sw.runs or sw.pretrain, f.name
+    r = _mmds("sweep", str(REPO / "experiments/claims-a2c.yaml"), "--out", str(tmp_path / "o"), "--dry-run", "--json")
     assert r.returncode == 0, r.stderr
     plan = json.loads(r.stdout)
-    assert plan["runs"] or plan["pretrain"]
+    assert list(plan["runs"]) == ["state", "blind", "a2c", "a2c-noattn", "ae", "random"]
+    assert plan["datasets"] == ["random"]
     assert not (tmp_path / "o").exists()  # a dry run writes nothing
 
 
@@ -85,7 +90,9 @@ def test_local_sweep_with_dataset_pretraining_probe_and_a_failing_branch(tmp_pat
     out = tmp_path / "out"
     r = _mmds("sweep", str(f), "--out", str(out), "--record", str(tmp_path / "rec"))
     assert r.returncode == 1, r.stdout + r.stderr
-    assert r.stderr.startswith("error: 2 of ") and "pretrain:dmr" in r.stderr and r.stderr.count("\n") == 1
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]  # after the progress bars
+    assert len(errors) == 1 and errors[0].startswith("error: 2 of ") and "pretrain:dmr" in errors[0]
+    assert r.stderr.splitlines()[-1] == errors[0] and "Traceback" not in r.stderr
     s = json.loads((out / "sweep.json").read_text())
     assert s["jobs"]["dataset:rnd"]["status"] == s["jobs"]["pretrain:ae"]["status"] == "done"
     assert set(s["failed"]) == {"pretrain:dmr", "run:dmr"} and "not pretrained" in s["failed"]["run:dmr"]

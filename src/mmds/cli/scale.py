@@ -50,13 +50,7 @@ def sweep(
     def bars(label: str, total: int, unit: str):
         return LazyBar(total, unit, label, console, rate=True)
 
-    s = run_sweep(sw, backend=backend, ray_address=ray_address, parallel=parallel, bars=bars)
-    if record:
-        from pathlib import Path
-
-        from mmds.sweep.records import copy_records
-
-        copy_records(sw.out, Path(record))
+    s = run_sweep(sw, backend=backend, ray_address=ray_address, parallel=parallel, bars=bars, record=record)
     if as_json:
         return emit(s)
     jobs = [v for k, v in s["jobs"].items() if not k.startswith("run:")]

@@ -201,8 +201,10 @@ def _outcome(get) -> dict:
 
 
 # ---- the sweep ---------------------------------------------------------------------------------
-def run_sweep(sw: Sweep, backend: str = "local", ray_address: str = "", parallel: int = 1, bars=None) -> dict:
-    """Run every stage of ``sw``; returns (and writes) ``OUT/sweep.json``'s content."""
+def run_sweep(sw: Sweep, backend: str = "local", ray_address: str = "", parallel: int = 1, bars=None,
+              record: str = "") -> dict:
+    """Run every stage of ``sw``; returns (and writes) ``OUT/sweep.json``'s content. ``record``: also copy
+    the small record files there (:mod:`mmds.sweep.records`), failed sweeps included."""
     from mmds.cluster import check_backend
 
     check_backend(backend)
@@ -221,8 +223,8 @@ def run_sweep(sw: Sweep, backend: str = "local", ray_address: str = "", parallel
             from mmds.cluster import connected
 
             with connected(ray_address) as ray:
-                return _stages(sw, RayBackend(ray, sw.out), backend, bars)
-        return _stages(sw, Local(parallel), backend, bars)
+                return _stages(sw, RayBackend(ray, sw.out), backend, bars, record)
+        return _stages(sw, Local(parallel), backend, bars, record)
 
 
 def _stage(name: str, jobs: list[Job], runner, record: dict, bars, unit: str) -> dict[str, dict]:
@@ -242,7 +244,7 @@ def _stage(name: str, jobs: list[Job], runner, record: dict, bars, unit: str) ->
     return outcomes
 
 
-def _stages(sw: Sweep, runner, backend: str, bars) -> dict:
+def _stages(sw: Sweep, runner, backend: str, bars, record_to: str = "") -> dict:
     from mmds.datasets.layout import write_json_atomic
     from mmds.versions import versions
 
@@ -290,6 +292,10 @@ def _stages(sw: Sweep, runner, backend: str, bars) -> dict:
     failed = {k: v["error"] for k, v in jobs.items() if v["status"] == "failed"}
     record.update(seconds=round(time.perf_counter() - t0, 1), failed=failed, runs=[str(p) for p in finished])
     write_json_atomic(sw.out / "sweep.json", record)
+    if record_to:
+        from mmds.sweep.records import copy_records
+
+        copy_records(sw.out, Path(record_to))
     if failed:
         key, err = next(iter(failed.items()))
         raise MmdsRuntimeError(f"{len(failed)} of {len(jobs)} sweep jobs failed, first {key}: {err} (the rest "
