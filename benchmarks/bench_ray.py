@@ -5,15 +5,16 @@ The Ray side runs on a real one-node cluster (2 CPUs) in a private network names
 (tests/loopback_ray.py; root and util-linux's unshare needed). Every figure is a median over rounds,
 rounds interleaved.
 
-* collection: cartpole-swingup, RGB + depth + state, 84x84, LeRobot output. Each command runs as a
-  user runs it (``python -m mmds collect``), for N and for 2N episodes. The marginal rate
-  ``N x steps / (t(2N) - t(N))`` is the steady-state frames/s with start-up (imports, Ray's actors:
-  a fresh Python importing torch + lerobot per actor) cancelled out; the whole-command rate at 2N is
-  printed too. Goal: Ray's marginal rate >= 0.9x the local one.
-* sweep: K tiny runs (state encoder, a few hundred frames, 1 seed each) with 2 CPUs per task, so
-  tasks run one at a time on the 2-CPU node. Overhead per run = (the sweep's wall time - the time
-  the jobs spent working, as each measured it) / K, for the local and the Ray backend. Goal: Ray's
-  < 2 s per run.
+* collection: cartpole-swingup, RGB + depth + state, 84x84, LeRobot output, run as a user runs it
+  (``python -m mmds collect --json``). From its summary: the steady rate (frames of the episodes
+  after the first finished one, over their time: start-up excluded) and the start-up (seconds to the
+  first finished episode: imports, renderers, and for Ray the actors, each a fresh Python importing
+  torch + lerobot). Goal: Ray's steady rate >= 0.9x the local one. The whole command's rate is
+  printed too.
+* sweep: K and 3K tiny runs (state encoder, a few hundred frames, 1 seed each) with 2 CPUs per task,
+  so tasks run one at a time on the 2-CPU node. Overhead = the sweep's time - the time its jobs spent
+  working, as each measured it; per run = (overhead(3K) - overhead(K)) / 2K, the rest is fixed
+  (connecting, the first worker's imports). Goal: Ray's per-run overhead < 2 s.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_ray.py [--episodes 8] [--steps 100] [--rounds 3] [--runs 6]
 """
@@ -40,8 +41,8 @@ COLLECT = ["collect", "--env", "dmc:cartpole-swingup", "--modalities", "rgb,dept
            "--workers", "2"]
 
 
-def _collect(cluster, backend: str, out: Path, episodes: int, steps: int) -> float:
-    args = [*COLLECT, "--episodes", str(episodes), "--max-steps", str(steps), "--out", str(out)]
+def _collect(cluster, backend: str, out: Path, episodes: int, steps: int) -> dict:
+    args = [*COLLECT, "--episodes", str(episodes), "--max-steps", str(steps), "--out", str(out), "--json"]
     if backend == "ray":
         args += ["--backend", "ray", "--ray-address", cluster.address]
     t = time.perf_counter()
@@ -50,7 +51,8 @@ def _collect(cluster, backend: str, out: Path, episodes: int, steps: int) -> flo
     if r.returncode != 0:
         raise SystemExit(f"{backend} collect failed: {r.stderr[-2000:]}")
     shutil.rmtree(out, ignore_errors=True)
-    return dt
+    s = json.loads(r.stdout)
+    return {"wall": dt, "steady": s["steady_fps"], "startup": s["startup_seconds"], "whole": s["frames"] / dt}
 
 
 def _sweep(cluster, backend: str, tmp: Path, runs: int, frames: int) -> dict:
@@ -71,51 +73,53 @@ def _sweep(cluster, backend: str, tmp: Path, runs: int, frames: int) -> dict:
     s = json.loads(r.stdout)
     work = sum(v.get("seconds", 0) for k, v in s["jobs"].items() if k.startswith("seed:"))
     shutil.rmtree(out, ignore_errors=True)
-    return {"wall": wall, "sweep_seconds": s["seconds"], "work": work,
-            "overhead_per_run": (s["seconds"] - work) / runs}
+    return {"wall": wall, "sweep_seconds": s["seconds"], "work": work, "overhead": s["seconds"] - work}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--episodes", type=int, default=12)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--runs", type=int, default=6)
-    ap.add_argument("--sweep-frames", type=int, default=300)
+    ap.add_argument("--runs", type=int, default=3, help="K: sweeps of K and 3K runs")
+    ap.add_argument("--sweep-frames", type=int, default=200)
     args = ap.parse_args()
     why = unavailable()
     if why:
         raise SystemExit(f"bench_ray: {why}")
-    n, steps = args.episodes, args.steps
-    times = {(b, k): [] for b in ("local", "ray") for k in (n, 2 * n)}
-    sweeps = {"local": [], "ray": []}
+    backends = ("local", "ray")
+    col = {b: [] for b in backends}
+    sw = {(b, k): [] for b in backends for k in (args.runs, 3 * args.runs)}
     with tempfile.TemporaryDirectory() as d, LoopbackCluster(head_cpus=2, node_cpus=0) as cluster:
         tmp = Path(d)
         for r in range(args.rounds):
-            for b in ("local", "ray"):
-                for k in (n, 2 * n):
-                    times[(b, k)].append(_collect(cluster, b, tmp / f"{b}-{k}-{r}", k, steps))
-                sweeps[b].append(_sweep(cluster, b, tmp, args.runs, args.sweep_frames))
+            for b in backends:
+                col[b].append(_collect(cluster, b, tmp / f"{b}-{r}", args.episodes, args.steps))
+                for k in (args.runs, 3 * args.runs):
+                    sw[(b, k)].append(_sweep(cluster, b, tmp, k, args.sweep_frames))
             print(f"round {r + 1}/{args.rounds} done", flush=True)
-    med = {key: statistics.median(v) for key, v in times.items()}
-    marginal = {b: n * steps / max(med[(b, 2 * n)] - med[(b, n)], 1e-9) for b in ("local", "ray")}
-    whole = {b: 2 * n * steps / med[(b, 2 * n)] for b in ("local", "ray")}
-    over = {b: statistics.median(x["overhead_per_run"] for x in sweeps[b]) for b in sweeps}
+    med = {b: {k: statistics.median(x[k] for x in col[b]) for k in col[b][0]} for b in backends}
     print(f"{platform.node()}: {os.cpu_count()} CPUs; cartpole-swingup RGB+depth+state 84x84, --workers 2, "
-          f"{n} / {2 * n} episodes x {steps} frames, medians of {args.rounds} rounds")
-    for b in ("local", "ray"):
-        print(f"  {b:5}: {med[(b, n)]:6.1f} s / {med[(b, 2 * n)]:6.1f} s per command; marginal "
-              f"{marginal[b]:6.1f} frames/s, whole command {whole[b]:6.1f} frames/s")
-    ratio = marginal["ray"] / marginal["local"]
-    print(f"  ray / local, marginal (steady state): {ratio:.2f}x (goal >= 0.9: {'met' if ratio >= 0.9 else 'NOT met'})"
-          f"; whole command at {2 * n} episodes: {whole['ray'] / whole['local']:.2f}x")
-    print(f"sweep: {args.runs} runs x 1 seed, {args.sweep_frames} frames each, one task at a time")
-    for b in ("local", "ray"):
-        w = statistics.median(x["sweep_seconds"] for x in sweeps[b])
-        k = statistics.median(x["work"] for x in sweeps[b])
-        print(f"  {b:5}: sweep {w:6.1f} s, jobs working {k:6.1f} s, overhead {over[b]:5.2f} s per run")
-    print(f"  ray's scheduling overhead per run: {over['ray']:.2f} s (goal < 2 s: "
-          f"{'met' if over['ray'] < 2 else 'NOT met'})")
+          f"{args.episodes} episodes x {args.steps} frames, medians of {args.rounds} rounds")
+    for b in backends:
+        m = med[b]
+        print(f"  {b:5}: steady {m['steady']:6.1f} frames/s, start-up {m['startup']:5.1f} s, command "
+              f"{m['wall']:5.1f} s ({m['whole']:5.1f} frames/s)")
+    ratio = med["ray"]["steady"] / med["local"]["steady"]
+    print(f"  ray / local, steady rate: {ratio:.2f}x (goal >= 0.9: {'met' if ratio >= 0.9 else 'NOT met'}); whole "
+          f"command: {med['ray']['whole'] / med['local']['whole']:.2f}x")
+    k = args.runs
+    print(f"sweep: {k} and {3 * k} runs x 1 seed, {args.sweep_frames} frames each, one task at a time")
+    per = {}
+    for b in backends:
+        o1, o3 = (statistics.median(x["overhead"] for x in sw[(b, n)]) for n in (k, 3 * k))
+        w1, w3 = (statistics.median(x["sweep_seconds"] for x in sw[(b, n)]) for n in (k, 3 * k))
+        per[b] = (o3 - o1) / (2 * k)
+        print(f"  {b:5}: sweep {w1:5.1f} s / {w3:5.1f} s, overhead {o1:5.1f} s / {o3:5.1f} s: "
+              f"{per[b]:5.2f} s per run + {o1 - k * per[b]:5.1f} s fixed")
+    verdict = "met" if per["ray"] < 2 else "NOT met"
+    print(f"  ray's scheduling overhead per run: {per['ray']:.2f} s (goal < 2 s: {verdict}); beyond local's: "
+          f"{per['ray'] - per['local']:.2f} s")
 
 
 if __name__ == "__main__":

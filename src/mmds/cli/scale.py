@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 from mmds.cli.app import app
-from mmds.cli.common import JsonOpt, console, emit, out
+from mmds.cli.common import ConfigOpt, JsonOpt, console, emit, out
 from mmds.cli.progress import LazyBar
 
 
@@ -27,6 +27,7 @@ def sweep(
     record: Annotated[str, typer.Option("--record", help="Also copy the records (configs, metrics, summaries, "
                                         "curves, report; no weights or data) to this folder.")] = "",
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the jobs and exit.")] = False,
+    config: ConfigOpt = "",
     as_json: JsonOpt = False,
 ) -> None:
     """Run a sweep: datasets, pretraining, eval runs x seeds (one job each, resumable), then one report."""

@@ -380,11 +380,12 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
         layout.staging_dir(root).mkdir(parents=True, exist_ok=True)
         layout.write_json_atomic(layout.state_dir(root) / "collect.json",
                                  {"config": cfg.to_dict(), "command": sys.argv, "versions": meta["versions"]})
-        frames, nodes = 0, None
+        frames, nodes, times = 0, None, []  # times: (seconds since start, frames so far) per finished episode
 
         def on_episode(record):
             nonlocal frames
             frames += record["frames"]
+            times.append((time.perf_counter() - t0, frames))
 
         if todo and single:
             rec = EpisodeRecorder(cfg, root, env=probe)
@@ -407,4 +408,15 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
     return {"out": str(root.resolve()), "episodes": len(episodes), "new_episodes": len(todo),
             "frames": sum(e["frames"] for e in episodes), "new_frames": frames,
             "bytes": lerobot_io.dir_size(root), "seconds": round(time.perf_counter() - t0, 2),
-            "formats": list(cfg.format), **({"ray_nodes": nodes} if nodes else {})}
+            "formats": list(cfg.format), **_pace(times), **({"ray_nodes": nodes} if nodes else {})}
+
+
+def _pace(times: list[tuple[float, int]]) -> dict:
+    """Start-up (seconds to the first finished episode: imports, renderers, Ray's actors) and the
+    steady rate after it (frames of the later episodes over their time), for the summary."""
+    if not times:
+        return {}
+    out = {"startup_seconds": round(times[0][0], 2)}
+    if len(times) > 1 and times[-1][0] > times[0][0]:
+        out["steady_fps"] = round((times[-1][1] - times[0][1]) / (times[-1][0] - times[0][0]), 1)
+    return out

@@ -135,10 +135,8 @@ class Local:
             outcomes = {}
             for job in jobs:
                 t = time.perf_counter()
-                try:
-                    outcomes[job.key] = {"result": run_job(job, progress), "seconds": time.perf_counter() - t}
-                except MmdsError as exc:
-                    outcomes[job.key] = {"error": str(exc)}
+                outcomes[job.key] = _outcome(lambda j=job, t=t: {"result": run_job(j, progress),
+                                                                 "seconds": time.perf_counter() - t})
             return outcomes
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
