@@ -7,7 +7,7 @@ rounds interleaved.
 
 * collection: cartpole-swingup, RGB + depth + state, 84x84, LeRobot output, run as a user runs it
   (``python -m mmds collect --json``). From its summary: the steady rate (frames of the episodes
-  after the first finished one, over their time: start-up excluded) and the start-up (seconds to the
+  finished after every worker finished one, over their time: start-up excluded) and the start-up (seconds to the
   first finished episode: imports, renderers, and for Ray the actors, each a fresh Python importing
   torch + lerobot). Goal: Ray's steady rate >= 0.9x the local one. The whole command's rate is
   printed too.
@@ -83,6 +83,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--runs", type=int, default=3, help="K: sweeps of K and 3K runs")
     ap.add_argument("--sweep-frames", type=int, default=200)
+    ap.add_argument("--only", choices=("collect", "sweep", "both"), default="both")
     args = ap.parse_args()
     why = unavailable()
     if why:
@@ -94,10 +95,20 @@ def main() -> None:
         tmp = Path(d)
         for r in range(args.rounds):
             for b in backends:
-                col[b].append(_collect(cluster, b, tmp / f"{b}-{r}", args.episodes, args.steps))
-                for k in (args.runs, 3 * args.runs):
+                if args.only != "sweep":
+                    col[b].append(_collect(cluster, b, tmp / f"{b}-{r}", args.episodes, args.steps))
+                for k in (args.runs, 3 * args.runs) if args.only != "collect" else ():
                     sw[(b, k)].append(_sweep(cluster, b, tmp, k, args.sweep_frames))
             print(f"round {r + 1}/{args.rounds} done", flush=True)
+    print(f"{platform.node()}: {os.cpu_count()} CPUs, medians of {args.rounds} rounds")
+    if args.only != "sweep":
+        _print_collect(args, col)
+    if args.only != "collect":
+        _print_sweep(args, sw)
+
+
+def _print_collect(args, col: dict) -> None:
+    backends = ("local", "ray")
     med = {b: {k: statistics.median(x[k] for x in col[b]) for k in col[b][0]} for b in backends}
     print(f"{platform.node()}: {os.cpu_count()} CPUs; cartpole-swingup RGB+depth+state 84x84, --workers 2, "
           f"{args.episodes} episodes x {args.steps} frames, medians of {args.rounds} rounds")
@@ -108,6 +119,10 @@ def main() -> None:
     ratio = med["ray"]["steady"] / med["local"]["steady"]
     print(f"  ray / local, steady rate: {ratio:.2f}x (goal >= 0.9: {'met' if ratio >= 0.9 else 'NOT met'}); whole "
           f"command: {med['ray']['whole'] / med['local']['whole']:.2f}x")
+
+
+def _print_sweep(args, sw: dict) -> None:
+    backends = ("local", "ray")
     k = args.runs
     print(f"sweep: {k} and {3 * k} runs x 1 seed, {args.sweep_frames} frames each, one task at a time")
     per = {}

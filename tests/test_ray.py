@@ -4,6 +4,7 @@ killed node's episodes re-run, a two-run sweep equal to the local one and resume
 and hostile worker replies that need no cluster."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -72,6 +73,11 @@ def test_collect_through_the_object_store_is_the_local_dataset(cluster, local_re
     assert validate(out).ok
     _same_dataset(local_reference, out)
     assert not (out / ".mmds/staging/.ray-driver").exists()
+    # a request no node can hold is refused at once (Ray would leave it pending forever), nothing written
+    r = cluster.mmds(*COLLECT, "--backend", "ray", "--ray-address", cluster.address, "--ray-num-gpus", "1",
+                     "--out", str(tmp_path / "gpu"))
+    assert r.returncode == 2 and "no node of the cluster has that" in r.stderr.splitlines()[-1], r.stderr
+    assert not (tmp_path / "gpu").exists()
 
 
 def test_sweep_on_ray_is_the_local_sweep_and_resumes(cluster, tmp_path):
@@ -134,12 +140,28 @@ def test_unreachable_cluster_and_bad_ray_options_are_one_line(tmp_path):
     r = _mmds(*COLLECT, "--backend", "ray", "--ray-address", "127.0.0.1:9", "--out", str(tmp_path / "a"))
     assert r.returncode == 1 and r.stderr.startswith("error: cannot reach the Ray cluster at 127.0.0.1:9"), r.stderr
     assert "Traceback" not in r.stderr and time.perf_counter() - t < 60 and not (tmp_path / "a").exists()
+    r = _mmds(*COLLECT, "--backend", "ray", "--ray-address", "auto", "--out", str(tmp_path / "c"),
+              env={k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"})
+    last = r.stderr.splitlines()[-1]  # none at all, or (the loopback cluster's raylet found) one not reachable here
+    assert r.returncode == 1 and ("no Ray cluster" in last or "cannot reach the Ray cluster" in last), r.stderr
+    assert not (tmp_path / "c").exists()
     for extra, msg in ((["--ray-staging", "nfs"], "unknown --ray-staging 'nfs'"),
                        (["--backend", "slurm"], "unknown --backend 'slurm': choose local or ray"),
                        (["--ray-address", "head-node"], "--ray-address 'head-node': give auto or HOST:PORT")):
         r = _mmds(*COLLECT, "--backend", "ray", *extra, "--out", str(tmp_path / "b"))
         assert r.returncode in (1, 2) and msg in r.stderr.splitlines()[0], r.stderr
         assert not (tmp_path / "b").exists() or not any((tmp_path / "b").iterdir())
+
+
+def test_a_worker_that_cannot_start_is_named_by_its_own_error():
+    from mmds.datasets.ray_collect import _init_cause
+
+    text = ("The actor died because of an error raised in its creation task, ray::Recorder.__init__()\n"
+            "  File \"x.py\", line 3, in __init__\n    raise MmdsRuntimeError(...)\n"
+            "mmds.errors.MmdsRuntimeError: --ray-staging shared: /data is not visible on this node (n2)")
+    assert _init_cause(text) == "--ray-staging shared: /data is not visible on this node (n2)"
+    assert _init_cause("...\nRuntimeError: Cannot initialize a headless EGL display.") == \
+        "RuntimeError: Cannot initialize a headless EGL display."
 
 
 def test_episode_files_returned_by_a_worker_stay_inside_staging(tmp_path):
@@ -156,5 +178,8 @@ def test_episode_files_returned_by_a_worker_stay_inside_staging(tmp_path):
         write_returned(root, 4, [("episode.json", "text")])
     with pytest.raises(MmdsRuntimeError, match="without its episode.json"):
         write_returned(root, 4, [("lerobot/x", b"")])
+    for bad in ([("episode.json",)], ["episode.json"], {"episode.json": b""}):
+        with pytest.raises(MmdsRuntimeError, match="implausible"):
+            write_returned(root, 4, bad)
     assert not (tmp_path / "outside").exists() and not list(tmp_path.rglob("evil"))
     assert set(layout.finished_staged(root)) == {3}

@@ -31,6 +31,9 @@ def _mmds(*args, **kw):
     ({"runs": {"a": {"encoder": "pretrain:nope"}}}, "no 'nope' in pretrain:"),
     ({"pretrain": {"p": {"method": "ae", "data": "dataset:nope"}}}, "no dataset 'nope'"),
     ({"grid": {"encoder": ["state", "/x/state"]}}, "two runs would be called 'state'"),
+    ({"grid": {"encoder": ["state", "../encoder"]}}, "a run would be called '..'"),
+    ({"runs": {"a": {"encoder": "state", "seeds": "4"}}}, "seeds must be a whole number"),
+    ({"runs": {"a": {"encoder": "state", "seeds": 10**8}}}, "seeds must be from 1 to 1000"),
     ({"runs": {"a": {"resources": {"cpus": -1}}}}, "cpus must be a number from 0 to 1024"),
     ({"runs": {"a": {"resources": {"tpus": 1}}}}, "unknown key 'tpus'"),
     ({"runs": {"a": {"encoder": "state", "algo": "dqn"}}}, "unknown algorithm 'dqn'"),
@@ -103,3 +106,9 @@ def test_local_sweep_with_dataset_pretraining_probe_and_a_failing_branch(tmp_pat
                 "pretrain/ae/probe.json"):
         assert (tmp_path / "rec" / rel).is_file(), rel
     assert not list((tmp_path / "rec").rglob("*.safetensors")) and not list((tmp_path / "rec").rglob("*.pt"))
+    # the file changed under a finished encoder: refused by name, not silently reused
+    r = _mmds("sweep", str(f), "--out", str(out), "--set", "pretrain.ae.steps=4")
+    assert r.returncode == 1 and "pretrain:ae" in r.stderr
+    s = json.loads((out / "sweep.json").read_text())
+    assert "was made with steps = 3, the file now says 4" in s["failed"]["pretrain:ae"]
+    assert s["jobs"]["dataset:rnd"]["status"].startswith("skipped") and "run:ae" in s["failed"]

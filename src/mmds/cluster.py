@@ -45,7 +45,17 @@ def check_address(address: str) -> None:
     """Refuse a malformed ``--ray-address``, or a ``HOST:PORT`` that does not accept a TCP connection
     within 5 s (before anything is written)."""
     address = address or os.environ.get("RAY_ADDRESS", "")
-    if address and address != "auto":
+    if address == "auto":  # the address `ray start` left on this machine: a stale one must not hang ray.init
+        try:
+            from ray._private.services import canonicalize_bootstrap_address
+
+            address = canonicalize_bootstrap_address("auto") or ""
+        except ConnectionError:
+            raise MmdsRuntimeError("--ray-address auto: no Ray cluster was started on this machine: start one "
+                                   "with `ray start --head`, or give --ray-address HOST:PORT") from None
+        except Exception:  # noqa: BLE001 - Ray's private helper changed: let ray.init find it
+            return
+    if address:
         _probe(address.removeprefix("ray://"))
 
 
@@ -136,6 +146,15 @@ def _quiet_stderr() -> Iterator[None]:
         os.close(saved)
 
 
+def check_fits(ray, cpus: float, gpus: float, what: str) -> None:
+    """Refuse a request no live node can hold (Ray would leave it pending forever, silently)."""
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    if nodes and not any(n.get("CPU", 0) >= cpus and n.get("GPU", 0) >= gpus for n in nodes):
+        most = max(nodes, key=lambda n: (n.get("GPU", 0), n.get("CPU", 0)))
+        raise MmdsError(f"{what}: {cpus:g} CPUs and {gpus:g} GPUs, but no node of the cluster has that (the "
+                        f"largest: {most.get('CPU', 0):g} CPUs, {most.get('GPU', 0):g} GPUs): ask for less")
+
+
 def counter(name: str):
     """A progress counter actor (no CPU) called ``name`` on the driver's node (it lives as long as the
     driver does, whichever worker node is lost): workers ``add``, the driver ``take``s."""
@@ -197,6 +216,6 @@ def worker_environment(num_gpus: float) -> None:
     gpus = ray.get_gpu_ids() if num_gpus else []
     if gpus:
         os.environ.setdefault("MUJOCO_GL", "egl")
-        os.environ["MUJOCO_EGL_DEVICE_ID"] = str(gpus[0])
+        os.environ.setdefault("MUJOCO_EGL_DEVICE_ID", str(gpus[0]))
     else:
         os.environ.setdefault("LP_NUM_THREADS", "0")

@@ -160,6 +160,8 @@ class EpisodeRecorder:
         cfg, env = self.cfg, self.env
         name = layout.episode_name(index)
         final = layout.staging_dir(self.root) / name
+        if (final / "episode.json").is_file():  # a re-run (Ray retried it) of an episode already staged whole
+            return json.loads((final / "episode.json").read_text())
         partial = final.with_name(name + ".partial")
         shutil.rmtree(partial, ignore_errors=True)
         partial.mkdir(parents=True)
@@ -363,10 +365,24 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
 
     make_policy(cfg.policy, probe.action_space, cfg.noise, env=probe)
     try:
-        with dataset_writer(root, "mmds collect"):
+        with _ray_connection(cfg), dataset_writer(root, "mmds collect"):
             return _record(cfg, root, probe, t0, progress)
     finally:
         probe.close()
+
+
+@contextlib.contextmanager
+def _ray_connection(cfg: CollectConfig):
+    """``--backend ray``: connect, and check that a recorder fits on some node, before anything is
+    written (a missing cluster or an impossible request leaves no folder)."""
+    if cfg.backend != "ray":
+        yield None
+        return
+    from mmds.cluster import check_fits, connected
+
+    with connected(cfg.ray_address, local_cpus=max(cfg.workers, int(cfg.ray_num_cpus * cfg.workers + 0.999))) as ray:
+        check_fits(ray, cfg.ray_num_cpus, cfg.ray_num_gpus, "a recorder (--ray-num-cpus / --ray-num-gpus)")
+        yield ray
 
 
 def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
@@ -408,15 +424,18 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
     return {"out": str(root.resolve()), "episodes": len(episodes), "new_episodes": len(todo),
             "frames": sum(e["frames"] for e in episodes), "new_frames": frames,
             "bytes": lerobot_io.dir_size(root), "seconds": round(time.perf_counter() - t0, 2),
-            "formats": list(cfg.format), **_pace(times), **({"ray_nodes": nodes} if nodes else {})}
+            "formats": list(cfg.format), **_pace(times, min(cfg.workers, len(todo))),
+            **({"ray_nodes": nodes} if nodes else {})}
 
 
-def _pace(times: list[tuple[float, int]]) -> dict:
+def _pace(times: list[tuple[float, int]], workers: int) -> dict:
     """Start-up (seconds to the first finished episode: imports, renderers, Ray's actors) and the
-    steady rate after it (frames of the later episodes over their time), for the summary."""
+    steady rate once every worker has finished an episode (frames of the later episodes over their
+    time), for the summary."""
     if not times:
         return {}
     out = {"startup_seconds": round(times[0][0], 2)}
-    if len(times) > 1 and times[-1][0] > times[0][0]:
-        out["steady_fps"] = round((times[-1][1] - times[0][1]) / (times[-1][0] - times[0][0]), 1)
+    k = max(workers, 1) - 1
+    if len(times) > k + 1 and times[-1][0] > times[k][0]:
+        out["steady_fps"] = round((times[-1][1] - times[k][1]) / (times[-1][0] - times[k][0]), 1)
     return out

@@ -93,6 +93,7 @@ def write_returned(root: Path, index: int, files: list) -> None:
     final = layout.staging_dir(root) / name
     partial = final.with_name(name + ".partial")
     if not isinstance(files, list) or len(files) > _MAX_FILES or \
+            not all(isinstance(f, tuple | list) and len(f) == 2 for f in files) or \
             sum(len(b) for _, b in files if isinstance(b, bytes)) > _MAX_BYTES:
         raise MmdsRuntimeError(f"a Ray worker returned an implausible episode {index}")
     shutil.rmtree(partial, ignore_errors=True)
@@ -148,6 +149,8 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
                     except ray.exceptions.RayTaskError as exc:
                         raise MmdsRuntimeError(f"collection failed on episode {index}: {_cause(exc)}") from None
                     except ray_errors as exc:
+                        if getattr(exc, "actor_init_failed", False):  # its __init__ raised: no retry helps
+                            raise MmdsRuntimeError(f"a collection worker could not start: {_init_cause(exc)}") from None
                         raise MmdsRuntimeError(f"a collection worker was lost {RETRIES} times (episode {index}, "
                                                f"{type(exc).__name__}): run again with --resume") from None
                     if "files" in result:
@@ -168,6 +171,18 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
                     ray.kill(a)
             with contextlib.suppress(OSError):
                 marker.unlink()
+
+
+def _init_cause(exc) -> str:
+    """The exception an actor's ``__init__`` raised, from Ray's text of it (the last line naming it)."""
+    import re
+
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        m = re.match(r"(?:[\w.]+\.)?(\w+(?:Error|Exception)): (.+)", ln)
+        if m:
+            return m.group(2) if m.group(1).startswith("Mmds") else f"{m.group(1)}: {m.group(2)}"
+    return lines[-1] if lines else type(exc).__name__
 
 
 def _cause(exc) -> str:

@@ -69,6 +69,38 @@ def _pretrained(out: Path) -> bool:
     return (out / "encoder" / "encoder.json").is_file() and (out / "summary.json").is_file()
 
 
+#: what a finished dataset / encoder must have been made with to count as this job's
+_FIXED = {"pretrain": ("method", "data", "encoder", "steps", "batch_size", "lr", "frame_stack", "streams", "seed",
+                       "no_attention", "options", "holdout")}
+
+
+def _made_with(job: Job) -> dict | None:
+    """The options a job's existing output was made with (None: nothing recorded)."""
+    out = Path(job.config.out)
+    f = out / ".mmds" / "collect.json" if job.kind == "dataset" else out / "config.json"
+    try:
+        return json.loads(f.read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def stale(job: Job) -> str:
+    """Why an existing dataset / encoder is not this job's (its file changed since), or ''."""
+    if job.kind == "seed":
+        return ""
+    old = _made_with(job)
+    if old is None:
+        return ""
+    from mmds.datasets.collect import _RESUME_FIXED
+
+    new = job.config.to_dict()
+    for k in _RESUME_FIXED if job.kind == "dataset" else _FIXED["pretrain"]:
+        if k in old and old.get(k) != new.get(k):
+            return (f"{job.config.out} was made with {k} = {old.get(k)!r}, the file now says {new.get(k)!r}: "
+                    "restore the file, or remove that folder to make it again")
+    return ""
+
+
 def is_done(job: Job) -> bool:
     cfg = job.config
     if job.kind == "dataset":
@@ -158,8 +190,14 @@ class Local:
 class RayBackend:
     """Ray tasks with each job's CPUs / GPUs; a task lost with its node is re-run (``RETRIES``)."""
 
-    def __init__(self, ray, out: Path):
-        from mmds.cluster import counter
+    def __init__(self, ray, out: Path, sw: Sweep | None = None):
+        from mmds.cluster import check_fits, counter
+
+        if sw is not None:  # a job no node can hold would wait forever
+            for j in [*sw.datasets, *sw.pretrain]:
+                check_fits(ray, j.cpus, j.gpus, f"{j.kind} {j.name}'s resources")
+            for name, (_, cpus, gpus) in sw.runs.items():
+                check_fits(ray, cpus, gpus, f"run {name}'s resources")
 
         self.ray, self.out, self.token = ray, out, secrets.token_hex(16)
         from mmds.datasets.layout import write_bytes_atomic
@@ -168,6 +206,10 @@ class RayBackend:
         self.counter_name = f"mmds-sweep-{self.token}"
         self.counter = counter(self.counter_name)
         self.fn = ray.remote(max_retries=RETRIES)(_ray_entry)
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            (self.out / ".mmds" / _TOKEN).unlink()
 
     def run(self, jobs: list[Job], progress) -> dict[str, dict]:
         from mmds.cluster import drain
@@ -208,27 +250,35 @@ def run_sweep(sw: Sweep, backend: str = "local", ray_address: str = "", parallel
     check_backend(backend)
     if parallel < 1:
         raise MmdsError(f"--parallel must be at least 1, got {parallel}")
+    if backend == "ray" and parallel > 1:
+        raise MmdsError("--parallel is for --backend local: on Ray, each job's resources decide how many run at once")
+    from mmds.datasets.writelock import dataset_writer
+
     if backend == "ray":
-        from mmds.cluster import check_address, require_ray
+        from mmds.cluster import check_address, connected, require_ray
 
         require_ray()
         check_address(ray_address)
+        with connected(ray_address) as ray:  # before anything is written
+            sw.out.mkdir(parents=True, exist_ok=True)
+            with dataset_writer(sw.out, "mmds sweep"):
+                backend_ = RayBackend(ray, sw.out, sw)
+                try:
+                    return _stages(sw, backend_, backend, bars, record)
+                finally:
+                    backend_.close()
     sw.out.mkdir(parents=True, exist_ok=True)
-    from mmds.datasets.writelock import dataset_writer
-
     with dataset_writer(sw.out, "mmds sweep"):
-        if backend == "ray":
-            from mmds.cluster import connected
-
-            with connected(ray_address) as ray:
-                return _stages(sw, RayBackend(ray, sw.out), backend, bars, record)
         return _stages(sw, Local(parallel), backend, bars, record)
 
 
 def _stage(name: str, jobs: list[Job], runner, record: dict, bars, unit: str) -> dict[str, dict]:
     todo, outcomes = [], {}
     for job in jobs:
-        if is_done(job):
+        why = stale(job)
+        if why:
+            record[job.key] = {"status": "failed", "error": why}
+        elif is_done(job):
             record[job.key] = {"status": "skipped (finished before)"}
         else:
             todo.append(job)
@@ -256,10 +306,11 @@ def _stages(sw: Sweep, runner, backend: str, bars, record_to: str = "") -> dict:
     _stage("pretraining", pre, runner, jobs, bars, "steps")
     ok_enc = {str(Path(j.config.out) / "encoder") for j in sw.pretrain if jobs.get(j.key, {}).get("status")
               not in ("failed", None)}
+    made_here = {str(Path(j.config.out) / "encoder") for j in sw.pretrain}
     seeds, runs = [], {}
     for name, (cfg, cpus, gpus) in sw.runs.items():
         key = f"run:{name}"
-        if cfg.encoder.startswith(str(sw.out / "pretrain")) and cfg.encoder not in ok_enc:
+        if cfg.encoder in made_here and cfg.encoder not in ok_enc:
             jobs[key] = {"status": "failed", "error": f"its encoder {cfg.encoder} was not pretrained"}
             continue
         try:

@@ -39,6 +39,7 @@ NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,79}")
 #: fields the sweep sets itself (folders, resuming, processes)
 _OWNED = {"out", "resume", "parallel", "extra"}
 _MAX_RUNS = 10_000
+_MAX_SEEDS = 1_000
 
 
 @dataclass
@@ -198,6 +199,8 @@ def _dataset_job(name: str, opts: dict, root: Path, where: str) -> Job:
         cfg.validate()
     except MmdsError as exc:
         raise MmdsError(f"{where}: {exc}") from None
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise MmdsError(f"{where}: an option has a value of the wrong type ({exc})") from None
     return Job("dataset", name, cfg, max(res[0], float(cfg.workers)), res[1])
 
 
@@ -248,6 +251,8 @@ def _runs(raw: dict, where: str) -> dict[str, dict]:
         for combo in itertools.product(*axes.values()):
             opts = dict(zip(axes, combo, strict=True))
             name = "_".join(_short(opts[k]) for k in varying) or "run"
+            if not NAME.fullmatch(name):
+                raise MmdsError(f"{where}: grid: a run would be called {name!r}: name it under runs: instead")
             if name in runs:
                 raise MmdsError(f"{where}: grid: two runs would be called {name!r}: name them under runs:")
             runs[name] = opts
@@ -284,6 +289,12 @@ def _eval_config(name: str, opts: dict, root: Path, pretrains: dict, where: str)
         kw["encoder"] = str(root / "pretrain" / ref / "encoder")
     elif enc not in KINDS:
         kw["encoder"] = str(Path(enc).expanduser().resolve())
+    for k in ("seeds", "seed", "frames", "eval_every", "eval_episodes", "frame_stack", "checkpoint_every"):
+        v = kw.get(k)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
+            raise MmdsError(f"{where}: {k} must be a whole number, got {v!r}")
+    if not 1 <= kw.get("seeds", 1) <= _MAX_SEEDS:
+        raise MmdsError(f"{where}: seeds must be from 1 to {_MAX_SEEDS}, got {kw.get('seeds')}")
     try:
         cfg = EvalConfig(**kw, out=str(root / "runs" / name), resume=True)
     except TypeError as exc:
@@ -295,4 +306,6 @@ def _eval_config(name: str, opts: dict, root: Path, pretrains: dict, where: str)
             check(cfg)
         except MmdsError as exc:
             raise MmdsError(f"{where}: {exc}") from None
+        except (TypeError, ValueError, AttributeError) as exc:  # a value of the wrong type
+            raise MmdsError(f"{where}: an option has a value of the wrong type ({exc})") from None
     return cfg
