@@ -12,9 +12,7 @@ import contextlib
 import dataclasses
 import gc
 import json
-import multiprocessing as mp
 import os
-import queue
 import shutil
 import sys
 import time
@@ -26,6 +24,7 @@ import numpy as np
 from mmds.datasets import layout, lerobot_io
 from mmds.datasets.episode_writer import FastEpisodeDataset
 from mmds.datasets.features import RGB_STORAGE, lerobot_features, to_frame
+from mmds.datasets.local_workers import os_error_message, run_parallel, warm_imports
 from mmds.datasets.sidecar import write_events
 from mmds.datasets.writelock import dataset_writer
 from mmds.errors import MmdsError, MmdsRuntimeError, is_disk_full
@@ -220,98 +219,6 @@ class EpisodeRecorder:
             raise
 
 
-# ---- workers ----------------------------------------------------------------------------------
-def _worker(cfg_dict: dict, root: str, tasks, results, slot: int = 0, n_workers: int = 1) -> None:
-    """Worker process: pull episode indices, record them, report frames and finished episodes."""
-    _pin_to_core(slot, n_workers)
-    try:
-        rec = EpisodeRecorder(CollectConfig(**cfg_dict), Path(root))
-        while True:
-            try:
-                index = tasks.get_nowait()
-            except queue.Empty:
-                break
-            record = rec.record(index, progress=lambda n: results.put(("frames", n)))
-            results.put(("episode", record))
-    except Exception as exc:  # reported to the parent, which raises it
-        msg = _os_error_message(exc, root) if isinstance(exc, OSError) or is_disk_full(exc) else \
-            f"{type(exc).__name__}: {exc}"
-        results.put(("error", msg))
-    results.put(("exit", None))
-
-
-def _pin_to_core(slot: int, n_workers: int) -> None:
-    """Pin worker ``slot`` to its own core when there are enough cores (a worker is single-threaded:
-    renderer, encoders and writers run in its main thread), so workers do not migrate and share."""
-    if not hasattr(os, "sched_setaffinity"):
-        return
-    cpus = sorted(os.sched_getaffinity(0))
-    if 1 < n_workers <= len(cpus):
-        with contextlib.suppress(OSError):
-            os.sched_setaffinity(0, {cpus[slot]})
-
-
-def _os_error_message(exc: BaseException, root) -> str:
-    if is_disk_full(exc):
-        return f"disk full while writing to {root}: free some space, then run again with --resume"
-    return f"cannot write to {root}: {getattr(exc, 'strerror', None) or exc}"
-
-
-def _warm_imports(cfg: CollectConfig) -> None:
-    """Import the writers' libraries (and compile rosbags' serialisers) once, before forking."""
-    if "lerobot" in cfg.format:
-        import lerobot.datasets.lerobot_dataset  # noqa: F401
-    if "mcap" in cfg.format:
-        from mmds.datasets.mcap_writer import warm_up
-
-        warm_up()
-
-
-def _run_parallel(cfg: CollectConfig, root: Path, todo: list[int], progress, on_episode) -> None:
-    # fork: workers inherit the imported libraries (lerobot + torch take seconds to import). Only
-    # safe while this process has no OpenGL context (environments render lazily; the CLI's parent
-    # never renders); otherwise spawn fresh interpreters.
-    from mmds.envs import renderer
-
-    fork_ok = sys.platform.startswith("linux") and not renderer.gl_context_opened
-    ctx = mp.get_context("fork" if fork_ok else "spawn")
-    tasks, results = ctx.Queue(), ctx.Queue()
-    for i in todo:
-        tasks.put(i)
-    n_workers = min(cfg.workers, len(todo))
-    procs = [ctx.Process(target=_worker, args=(cfg.to_dict(), str(root), tasks, results, k, n_workers), daemon=True)
-             for k in range(n_workers)]
-    for p in procs:
-        p.start()
-    alive, error = n_workers, None
-    try:
-        while alive:
-            try:
-                kind, payload = results.get(timeout=1.0)
-            except queue.Empty:
-                if not any(p.is_alive() for p in procs):
-                    raise MmdsRuntimeError("collection workers died unexpectedly: run again with --resume") from None
-                continue
-            if kind == "frames" and progress:
-                progress(payload)
-            elif kind == "episode":
-                on_episode(payload)
-            elif kind == "error":
-                error = error or payload
-                for p in procs:
-                    p.terminate()
-            elif kind == "exit":
-                alive -= 1
-    finally:
-        for p in procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.kill()
-    if error:
-        raise MmdsRuntimeError(error if error.startswith(("disk full", "cannot write")) else
-                               f"collection failed: {error}")
-
-
 # ---- the command ------------------------------------------------------------------------------
 def _prepare(cfg: CollectConfig, root: Path) -> list[int]:
     """Check the output folder and return the episode indices still to record."""
@@ -357,7 +264,7 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
     cfg.validate()
     _software_render_threads()
     if cfg.backend == "local":
-        _warm_imports(cfg)  # Ray's workers import for themselves
+        warm_imports(cfg)  # Ray's workers import for themselves
     root = Path(cfg.out)
     t0 = time.perf_counter()
     probe = _make_env(cfg)  # validates every env option before anything touches the disk
@@ -412,13 +319,13 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
 
             nodes = run_ray(cfg, root, todo, progress, on_episode)
         elif todo:
-            _run_parallel(cfg, root, todo, progress, on_episode)
+            run_parallel(cfg, root, todo, progress, on_episode)
         layout.commit(root, meta, "lerobot" in cfg.format, upto=cfg.episodes)
     except MmdsError:
         raise
     except Exception as exc:
         if isinstance(exc, OSError) or is_disk_full(exc):
-            raise MmdsRuntimeError(_os_error_message(exc, root)) from None
+            raise MmdsRuntimeError(os_error_message(exc, root)) from None
         raise
     episodes = layout.committed_episodes(root)
     return {"out": str(root.resolve()), "episodes": len(episodes), "new_episodes": len(todo),
