@@ -86,9 +86,11 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
     dist = init_distributed(device)
     device = dist.device(device)
     try:
-        return _pretrain(cfg, progress, dist, device, out, ckpt_path)
+        summary = _pretrain(cfg, progress, dist, device, out, ckpt_path)
+        dist.barrier()  # ranks leave together: a rank whose gloo threads are still live at exit can abort
+        return summary
     finally:
-        dist.close()
+        dist.close()  # no barrier after an exception: a rank that failed alone would wait for the others
 
 
 def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path: Path) -> dict:
