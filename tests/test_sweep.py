@@ -60,7 +60,9 @@ def test_grid_names_set_overrides_and_cli_errors(tmp_path):
     for args, code, msg in ((["sweep", str(tmp_path / "none.yaml")], 2, "sweep file"),
                             (["sweep", str(f), "--set", "frames"], 2, "--set 'frames': expected key.path=value"),
                             (["sweep", str(f), "--backend", "slurm", "--out", str(tmp_path / "x")], 2,
-                             "unknown --backend 'slurm'")):
+                             "unknown --backend 'slurm'"),
+                            (["sweep", str(f), "--backend", "ray", "--parallel", "2", "--out", str(tmp_path / "x")], 2,
+                             "--parallel is for --backend local")):
         r = _mmds(*args)
         assert r.returncode == code and r.stderr.startswith("error: ") and msg in r.stderr, r.stderr
         assert "Traceback" not in r.stderr and not (tmp_path / "x").exists()

@@ -123,7 +123,7 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
     token = secrets.token_hex(16)
     marker = layout.staging_dir(root) / _TOKEN
     layout.write_bytes_atomic(marker, token.encode())
-    with connected(cfg.ray_address, local_cpus=max(cfg.workers, int(cfg.ray_num_cpus * cfg.workers + 0.999))) as ray:
+    with connected(cfg.ray_address) as ray:  # collect() connected already (sized there): this reuses it
         ray_errors = (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError)
         progress_name = f"mmds-progress-{token}"
         progress_actor = counter(progress_name)
