@@ -83,7 +83,7 @@ def naive(out: Path, episodes: int, steps: int) -> dict:
 
 
 def mmds_run(out: Path, episodes: int, steps: int, workers: int, formats: tuple[str, ...]) -> dict:
-    from mmds.datasets.collect import CollectConfig, collect
+    from mmds.record import CollectConfig, collect
 
     cfg = CollectConfig(out=str(out), episodes=episodes, max_steps=steps, workers=workers, format=formats,
                         modalities=("rgb", "depth", "state"), size=84)
@@ -103,8 +103,8 @@ def child(args) -> None:
     """Run one variant after importing everything; print its timing as JSON."""
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import cost is not part of the measurement)
 
-    import mmds.datasets.collect  # noqa: F401
     import mmds.envs.dmc  # noqa: F401
+    import mmds.record.collect  # noqa: F401
     from mmds.datasets.mcap_writer import typestore
 
     typestore()

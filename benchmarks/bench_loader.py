@@ -36,9 +36,9 @@ def main() -> None:
     import torch
 
     from mmds.datasets.cache import build_cache, load_cache
-    from mmds.datasets.collect import CollectConfig, collect
     from mmds.datasets.lerobot_io import open_dataset
     from mmds.datasets.loader import BatchLoader, LoaderConfig
+    from mmds.record import CollectConfig, collect
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_loader_"))
     try:

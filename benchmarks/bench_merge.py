@@ -25,9 +25,10 @@ def main() -> None:
     import lerobot.datasets.compute_stats  # noqa: F401
 
     from mmds.datasets import layout
-    from mmds.datasets.collect import CollectConfig, EpisodeRecorder
     from mmds.datasets.fast_merge import merge_episodes
     from mmds.datasets.lerobot_io import aggregate
+    from mmds.record import CollectConfig
+    from mmds.record.recorder import EpisodeRecorder
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=8)

@@ -50,8 +50,8 @@ def main() -> None:
     import torch
 
     from mmds.datasets.cache import build_cache
-    from mmds.datasets.collect import CollectConfig, collect
     from mmds.pretrain import PretrainConfig, pretrain
+    from mmds.record import CollectConfig, collect
 
     cuda = torch.cuda.is_available() and args.device in ("auto", "cuda")
     tmp = Path(tempfile.mkdtemp(prefix="bench_pretrain_"))

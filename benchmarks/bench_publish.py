@@ -47,9 +47,9 @@ def main() -> None:
                       AWS_ENDPOINT_URL=f"http://127.0.0.1:{port}")
     boto3.client("s3").create_bucket(Bucket="bench")
 
-    from mmds.datasets.collect import CollectConfig, collect
     from mmds.datasets.publish import open_store, publish
     from mmds.datasets.validate import validate
+    from mmds.record import CollectConfig, collect
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_publish_"))
     try:

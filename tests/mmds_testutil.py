@@ -21,14 +21,10 @@ def run_steps(env, n: int, seed: int = 0, action: float | None = None):
 
 
 def find_testdata() -> Path:
-    """The shared recordings: $MMDS_TESTDATA, ../shared/testdata beside the checkout, shared/ inside it,
-    or the workspace's /work/shared/testdata."""
-    repo = Path(__file__).resolve().parents[1]
-    for c in (os.environ.get("MMDS_TESTDATA"), repo.parent / "shared" / "testdata", repo / "shared" / "testdata",
-              "/work/shared/testdata"):
-        if c and (Path(c) / "evt3_ros1.bag").is_file():
-            return Path(c)
-    return repo.parent / "shared" / "testdata"
+    """The real recordings the import tests read: ``tests/data`` (Apache-2.0 bags of other projects,
+    sources and licenses in its README), or ``$MMDS_TESTDATA`` to test against another copy."""
+    env = os.environ.get("MMDS_TESTDATA")
+    return Path(env) if env else Path(__file__).resolve().parent / "data"
 
 
 def evt3_reference(payloads: list[bytes]) -> np.ndarray:

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mmds import fsio
 from mmds.datasets import layout
-from mmds.datasets.collect import CollectConfig, collect
 from mmds.datasets.features import unflatten
 from mmds.datasets.lerobot_io import open_dataset
 from mmds.datasets.mcap_writer import typestore
@@ -23,6 +23,7 @@ from mmds.datasets.validate import repair, validate
 from mmds.envs import make_env
 from mmds.errors import MmdsError
 from mmds.policies import make_policy
+from mmds.record import CollectConfig, collect
 
 MODS = ("rgb", "depth", "segmentation", "events", "state")
 BASE = dict(modalities=MODS, size=32, episodes=2, max_steps=6, seed=3)
@@ -269,7 +270,7 @@ def test_interrupted_swap_rolls_forward(dataset, tmp_path):
     shutil.copytree(src, root)
     new = layout.state_dir(root) / "merge.tmp"
     shutil.copytree(src, new, ignore=shutil.ignore_patterns(".mmds", "mcap", "events"))
-    layout.write_json_atomic(layout.state_dir(root) / "swap.json", {"new": str(new)})
+    fsio.write_json_atomic(layout.state_dir(root) / "swap.json", {"new": str(new)})
     old = layout.state_dir(root) / "old"
     old.mkdir()
     os.replace(root / "meta", old / "meta")  # crashed right after taking the old meta out
@@ -370,9 +371,9 @@ def test_policies_ou_checkpoint_and_noise(tmp_path):
 
 def test_fast_merge_equals_lerobot_aggregate(tmp_path):
     """The commit's fast path gives what lerobot's own aggregate_datasets gives: rows, frames, stats."""
-    from mmds.datasets.collect import EpisodeRecorder
     from mmds.datasets.fast_merge import merge_episodes
     from mmds.datasets.lerobot_io import aggregate
+    from mmds.record.recorder import EpisodeRecorder
 
     cfg = CollectConfig(out=str(tmp_path / "st"), **dict(BASE, episodes=3))
     rec = EpisodeRecorder(cfg, tmp_path / "st")

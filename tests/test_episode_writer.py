@@ -7,11 +7,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from mmds.datasets.collect import CollectConfig, _make_env, dataset_features
 from mmds.datasets.episode_writer import FastEpisodeDataset, _video_stats
 from mmds.datasets.features import to_frame
 from mmds.datasets.lerobot_io import EpisodeDataset, open_dataset
 from mmds.datasets.mcap_writer import EpisodeMcapWriter, joint_layout, typestore
+from mmds.record import CollectConfig
+from mmds.record.recorder import dataset_features, make_env
 
 N = 24
 
@@ -19,7 +20,7 @@ N = 24
 @pytest.fixture(scope="module")
 def episode():
     cfg = CollectConfig(modalities=("rgb", "depth", "segmentation", "state"), size=32)
-    env = _make_env(cfg)
+    env = make_env(cfg)
     feats = dataset_features(cfg, env)
     obs, info = env.reset(seed=5)
     rng = np.random.default_rng(5)

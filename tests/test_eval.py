@@ -173,7 +173,7 @@ def test_gae_matches_hand_computation():
 
 @pytest.mark.parametrize("kind", ["frozen", "finetune", "random", "scratch", "blind"])
 def test_every_encoder_kind_runs_and_exports_a_policy(kind, exported, tmp_path):
-    from mmds.datasets.collect import CollectConfig, collect
+    from mmds.record import CollectConfig, collect
 
     encoder = {"frozen": str(exported), "finetune": str(exported)}.get(kind, kind)
     mode = "finetune" if kind in ("finetune", "scratch") else "frozen"
@@ -193,8 +193,8 @@ def test_every_encoder_kind_runs_and_exports_a_policy(kind, exported, tmp_path):
 
 
 def test_finetune_with_the_pretraining_loss_kept_on(tmp_path):
-    from mmds.datasets.collect import CollectConfig, collect
     from mmds.pretrain import PretrainConfig, pretrain
+    from mmds.record import CollectConfig, collect
 
     collect(CollectConfig(out=str(tmp_path / "ds"), env="dmc:cartpole-balance", episodes=2, max_steps=10, size=64,
                           modalities=("rgb", "depth", "state")))

@@ -169,7 +169,7 @@ def test_got_sac_and_discrete_ppo_on_nav_end_to_end(tmp_path):
     assert "success mean ± std" in md and "SPL IQM [95% CI]" in md and "collisions" in md
     assert (tmp_path / "rep" / "curves_success_rate.png").is_file()
 
-    from mmds.datasets.collect import CollectConfig, collect
+    from mmds.record import CollectConfig, collect
 
     for policy, opts in ((run / "seed_0" / "policy", {"max_steps": 8, "arena": "8x6"}),
                          (ppo / "seed_0" / "policy", {"actions": "discrete", "collision": "count"})):
@@ -181,8 +181,8 @@ def test_got_sac_and_discrete_ppo_on_nav_end_to_end(tmp_path):
 
 
 def test_pretraining_methods_train_got_on_a_nav_dataset(tmp_path):
-    from mmds.datasets.collect import CollectConfig, collect
     from mmds.pretrain.trainer import PretrainConfig, pretrain
+    from mmds.record import CollectConfig, collect
 
     data = tmp_path / "nav"
     collect(CollectConfig(out=str(data), env="nav:pointgoal", episodes=3, max_steps=12, size=(64, 80),

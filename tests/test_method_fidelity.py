@@ -10,11 +10,11 @@ import torch
 
 from mmds import encoders
 from mmds.datasets.cache import load_cache
-from mmds.datasets.collect import CollectConfig, collect
 from mmds.datasets.loader import BatchLoader, LoaderConfig
 from mmds.errors import MmdsError
 from mmds.pretrain import PretrainConfig, pretrain
 from mmds.pretrain.build import build_method
+from mmds.record import CollectConfig, collect
 
 RGB, DEPTH, EV = "observation.images.fixed", "observation.images.fixed_depth", "observation.events.fixed"
 METHODS = ("a2c", "dmr", "ddm", "curl", "ae", "deepmdp", "random")

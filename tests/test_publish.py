@@ -8,10 +8,10 @@ import sys
 
 import pytest
 
-from mmds.datasets.collect import CollectConfig, collect
 from mmds.datasets.publish import MANIFEST, build_manifest, publish, pull
 from mmds.datasets.validate import validate
 from mmds.errors import MmdsError
+from mmds.record import CollectConfig, collect
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from mmds import fsio
 from mmds.datasets import hub as H
 from mmds.datasets import layout
 from mmds.datasets import publish as P
@@ -279,7 +280,7 @@ def test_journal_of_a_moved_dataset_rolls_forward(tmp_path):
     _outside_dataset(merge)
     (ds / "meta").mkdir()
     (ds / "meta" / "old.json").write_text("{}")
-    layout.write_json_atomic(ds / ".mmds" / "swap.json", {"new": str(tmp_path / "was-here" / ".mmds" / "merge.tmp")})
+    fsio.write_json_atomic(ds / ".mmds" / "swap.json", {"new": str(tmp_path / "was-here" / ".mmds" / "merge.tmp")})
     layout.roll_forward(ds)
     assert (ds / "meta" / "info.json").is_file() and not (ds / "meta" / "old.json").exists()
     assert (ds / "data" / "sentinel").read_bytes() == ORIGINAL and not merge.exists()
@@ -378,7 +379,7 @@ def test_local_writes_are_fsynced_before_rename(world, monkeypatch):
     monkeypatch.setattr(os, "rename", rename(real_rename))
     P.publish(src, str(world / "store"), check=False)  # objects, manifest, hash cache
     P.pull(str(world / "store"), world / "out")  # pulled files
-    layout.write_json_atomic(world / "out" / ".mmds" / "collect.json", {"x": 1})
+    fsio.write_json_atomic(world / "out" / ".mmds" / "collect.json", {"x": 1})
     renames = [(i, e) for i, e in enumerate(events) if e[0] == "rename"]
     moved = {os.path.basename(e[2]) for _, e in renames}
     assert {MANIFEST, "hashes.json", "x.bin", "info.json", "collect.json"} <= moved, moved

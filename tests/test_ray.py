@@ -154,7 +154,7 @@ def test_unreachable_cluster_and_bad_ray_options_are_one_line(tmp_path):
 
 
 def test_a_worker_that_cannot_start_is_named_by_its_own_error():
-    from mmds.datasets.ray_collect import _init_cause
+    from mmds.record.ray_actors import _init_cause
 
     text = ("The actor died because of an error raised in its creation task, ray::Recorder.__init__()\n"
             "  File \"x.py\", line 3, in __init__\n    raise MmdsRuntimeError(...)\n"
@@ -165,7 +165,7 @@ def test_a_worker_that_cannot_start_is_named_by_its_own_error():
 
 
 def test_episode_files_returned_by_a_worker_stay_inside_staging(tmp_path):
-    from mmds.datasets.ray_collect import write_returned
+    from mmds.record.ray_actors import write_returned
 
     root = tmp_path / "ds"
     good = [("episode.json", b"{}"), ("lerobot/meta/info.json", b"{}")]

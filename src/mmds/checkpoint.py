@@ -35,7 +35,7 @@ def save_checkpoint(state: dict, path: str | Path) -> None:
     surfaces as the OS's ENOSPC, not as torch's zip-writer error), fsynced, then renamed."""
     import io
 
-    from mmds.datasets.layout import write_bytes_atomic
+    from mmds.fsio import write_bytes_atomic
 
     buf = io.BytesIO()
     torch.save(state, buf)

@@ -47,14 +47,14 @@ def _no_bar(label: str, total: int, unit: str):
 
 
 def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_bar) -> dict:
-    """Collect episodes with ``cfg`` (a :class:`~mmds.datasets.collect.CollectConfig` whose ``out``
+    """Collect episodes with ``cfg`` (a :class:`~mmds.record.CollectConfig` whose ``out``
     is the demo folder; the dataset goes to ``out/dataset``), view episode 0, then (``budget.train``)
     pretrain, evaluate and report; returns the summary. ``bars(label, total, unit)`` gives a
     context manager yielding a progress callback for each training stage."""
-    from mmds.datasets.collect import collect
-    from mmds.datasets.layout import write_json_atomic
     from mmds.datasets.view import view
     from mmds.envs import make_env
+    from mmds.fsio import write_json_atomic
+    from mmds.record import collect
     from mmds.versions import versions
 
     out = Path(cfg.out)

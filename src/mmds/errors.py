@@ -12,8 +12,11 @@ from __future__ import annotations
 import errno
 
 
-class MmdsError(ValueError):
-    """A usage mistake: the message is one line that says what to change. Exit status 2."""
+class MmdsError(Exception):
+    """A usage mistake: the message is one line that says what to change. Exit status 2.
+
+    Not a ``ValueError``: code that catches a library's ``ValueError`` must not swallow mmds'
+    own errors (a full disk is no ValueError either); catch :class:`MmdsError` by name."""
 
     exit_code = 2
 

@@ -10,7 +10,8 @@ import time
 from pathlib import Path
 
 from mmds.datasets import manifest as mf
-from mmds.datasets.publish import LOCAL_STATE, MANIFEST, _first_line, _local_error, _secrets
+from mmds.datasets.manifest import LOCAL_STATE, MANIFEST
+from mmds.datasets.store_errors import first_line, local_error, secrets_of
 from mmds.errors import MmdsError, MmdsRuntimeError
 
 
@@ -46,7 +47,7 @@ def publish_hub(src: Path, url: str, man: dict) -> dict:
                         commit_message=f"mmds manifest {man['fingerprint'][:12]}")
     except Exception as exc:  # noqa: BLE001
         raise MmdsRuntimeError(f"{url}: {type(exc).__name__}: "
-                               f"{_first_line(exc, _secrets(url, None, (token,)))}") from None
+                               f"{first_line(exc, secrets_of(url, None, (token,)))}") from None
     return {"url": url, "files": len(man["files"]), "uploaded_files": len(man["files"]), "bytes": man["bytes"],
             "uploaded_bytes": man["bytes"], "fingerprint": man["fingerprint"],
             "seconds": round(time.perf_counter() - t0, 2)}
@@ -59,10 +60,10 @@ def pull_hub(url: str, part: Path, dst: Path) -> dict:
     try:
         snapshot_download(repo_id=repo, repo_type="dataset", local_dir=str(part))
     except Exception as exc:  # noqa: BLE001
-        local = _local_error(exc, part, dst)
+        local = local_error(exc, part, dst)
         if local is not None:
             raise local from None
-        raise MmdsRuntimeError(f"{url}: {type(exc).__name__}: {_first_line(exc, _secrets(url, None))}") from None
+        raise MmdsRuntimeError(f"{url}: {type(exc).__name__}: {first_line(exc, secrets_of(url, None))}") from None
     return checked_snapshot(part, url)
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import ctypes
 from pathlib import Path
 
-from mmds.datasets import layout, lerobot_io
+from mmds import fsio
+from mmds.datasets import layout
 from mmds.errors import MmdsError
 
 
@@ -23,7 +24,7 @@ def dataset_info(root: str | Path) -> dict:
         raise MmdsError(f"{root} is not an mmds dataset (no meta/mmds.json): pass the folder given to --out")
     spec = meta["spec"]
     episodes = meta.get("episodes", [])
-    parts = {name: lerobot_io.dir_size(root / name) for name in ("data", "videos", "images", "meta", "events", "mcap")
+    parts = {name: fsio.dir_size(root / name) for name in ("data", "videos", "images", "meta", "events", "mcap")
              if (root / name).exists()}
     return {
         "root": str(root.resolve()),

@@ -26,15 +26,19 @@ hard-linked into place before the swap, so a crash leaves at most orphans that
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import shutil
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
-from mmds.datasets import fast_merge, lerobot_io
+from mmds.datasets import fast_merge
 from mmds.datasets.sidecar import sidecar_path
 from mmds.errors import MmdsRuntimeError
+from mmds.fsio import dir_size, fsync_tree, publish_folder, write_json_atomic
 
 LEROBOT_DIRS = ("data", "videos", "images")
 
@@ -65,41 +69,61 @@ def mcap_path(root: Path, index: int) -> Path:
     return Path(root) / "mcap" / f"{episode_name(index)}.mcap"
 
 
-def fsync_dir(path: Path) -> None:
-    """fsync a folder so that a rename in it is durable (best effort: some file systems refuse)."""
+DATASET_FORMAT = "mmds-dataset/1"
+
+
+def dataset_meta(spec: dict, formats: list[str], config: dict, features: list[str], policy: dict | None,
+                 versions: dict, **extra) -> dict:
+    """The ``meta/mmds.json`` content of a dataset, without its ``episodes`` (:func:`commit` adds them).
+    ``spec``: the environment's (or import's) stream description; ``extra``: e.g. ``import``."""
+    return {"format": DATASET_FORMAT, "spec": spec, "formats": list(formats), "config": config, "policy": policy,
+            "command": list(sys.argv), "versions": versions, "features": sorted(features), **extra}
+
+
+class EpisodeStage:
+    """An episode being written into ``.mmds/staging``: fill :attr:`path`, then :meth:`finish`."""
+
+    def __init__(self, root: Path, index: int):
+        self.index = index
+        self.final = staging_dir(root) / episode_name(index)
+        self.path = self.final.with_name(self.final.name + ".partial")
+        self.done = False
+
+    def finish(self, record: dict) -> dict:
+        """Write ``episode.json`` (``record`` plus the episode's ``bytes``), then :meth:`publish`.
+        Returns the record as written."""
+        record = dict(record, bytes=dir_size(self.path))
+        write_json_atomic(self.path / "episode.json", record)
+        self.publish()
+        return record
+
+    def publish(self) -> None:
+        """Make the episode finished (its ``episode.json`` already written): everything fsynced, one
+        rename to ``episode-N``, the staging folder fsynced."""
+        publish_folder(self.path, self.final)
+        self.done = True
+
+
+@contextlib.contextmanager
+def stage_episode(root: Path, index: int) -> Iterator[EpisodeStage]:
+    """The one way an episode enters a dataset: ``with stage_episode(root, i) as st: write into
+    st.path; st.finish(record)``. A fresh, empty ``episode-N.partial`` folder is made (a leftover of
+    an interrupted run is removed); if the block raises or never calls ``finish``, the partial
+    folder is removed and nothing is staged (:func:`commit` merges only finished episodes)."""
+    st = EpisodeStage(Path(root), index)
+    shutil.rmtree(st.path, ignore_errors=True)
+    st.path.mkdir(parents=True)
     try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
+        yield st
     finally:
-        os.close(fd)
+        if not st.done:
+            shutil.rmtree(st.path, ignore_errors=True)
 
 
-def write_bytes_atomic(path: Path, data: bytes | memoryview) -> None:
-    """``path`` holds ``data`` whole or its old content: written under a name unique to this process,
-    fsynced, renamed, its folder fsynced (a failure removes the temporary file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """``path`` holds ``data`` (as indented JSON) whole or its old content."""
-    write_bytes_atomic(path, json.dumps(data, indent=2, default=str).encode())
+def staged_record(root: Path, index: int) -> dict | None:
+    """The record of episode ``index`` if it is already staged whole (a re-run of it only repeats work)."""
+    p = staging_dir(root) / episode_name(index) / "episode.json"
+    return json.loads(p.read_text()) if p.is_file() else None
 
 
 def read_mmds_json(root: Path) -> dict | None:
@@ -180,7 +204,7 @@ def commit(root: Path, meta: dict, has_lerobot: bool, upto: int | None = None) -
         merge = state_dir(root) / "merge.tmp"
         fast_merge.merge_episodes(root if episodes else None, [staged[i] / "lerobot" for i in new], merge)
         write_json_atomic(merge / "meta" / "mmds.json", full_meta)
-        lerobot_io.fsync_tree(merge)
+        fsync_tree(merge)
         write_json_atomic(state_dir(root) / "swap.json", {"new": str(merge.resolve())})
         roll_forward(root)
     else:

@@ -170,15 +170,3 @@ def open_dataset(root: str | Path, episodes: list[int] | None = None):
         return LeRobotDataset(REPO_ID, root=root, episodes=episodes, video_backend="pyav", depth_output_unit="m")
 
 
-def dir_size(path: Path) -> int:
-    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
-
-
-def fsync_tree(path: Path) -> None:
-    """fsync every file and folder under ``path`` (before an atomic rename commits it)."""
-    for p in sorted(Path(path).rglob("*"), reverse=True) + [Path(path)]:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)

@@ -136,7 +136,7 @@ def build_manifest(root: str | Path) -> dict:
         new_cache[rel] = [*key, sha]
         files[rel] = {"size": st.st_size, "sha256": sha}
     if cache_p.parent.is_dir():
-        from mmds.datasets.layout import write_bytes_atomic
+        from mmds.fsio import write_bytes_atomic
 
         write_bytes_atomic(cache_p, json.dumps(new_cache).encode())
     return {"format": FORMAT, "files": files, "fingerprint": fingerprint(files),

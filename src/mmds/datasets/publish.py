@@ -31,76 +31,20 @@ usual environment / config files (AWS_* variables or profiles for S3, ``HF_TOKEN
 from __future__ import annotations
 
 import json
-import os
 import re
 import time
 import uuid
 from pathlib import Path
-from urllib.parse import quote
 
 from mmds.datasets import manifest as mf
 from mmds.datasets.manifest import FORMAT, LOCAL_STATE, MANIFEST, build_manifest, local_files, sha256_file
+from mmds.datasets.store_errors import first_line, local_error, safe_url, scrub, secrets_of
 from mmds.errors import MmdsError, MmdsRuntimeError, disk_full
 
 __all__ = ["FORMAT", "LOCAL_STATE", "MANIFEST", "build_manifest", "local_files", "publish", "pull", "read_manifest"]
 
 OBJECTS = "objects"
 _SHA256 = re.compile(r"[0-9a-f]{64}")
-
-
-# ---- remote side --------------------------------------------------------------------------------
-_ENV_SECRETS = ("AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "HF_TOKEN", "AWS_ACCESS_KEY_ID")
-_SECRET_NAME = re.compile(r"key|secret|token|pass|cred|auth|sig|session|account", re.I)
-_USERINFO = re.compile(r"://([^/?#@\s]+)@")
-_QUERY_VALUE = re.compile(r"[?&][^=&#\s]+=([^&#\s\"']+)")
-
-
-def _safe(url: str) -> str:
-    """A URL without credentials (user:password@ or a query string) for messages."""
-    if "://" in url:
-        scheme, rest = url.split("://", 1)
-        rest = rest.split("@", 1)[-1] if "@" in rest.split("/", 1)[0] else rest
-        return f"{scheme}://{rest.split('?', 1)[0]}"
-    return url
-
-
-def _secrets(url: str, storage_options: dict | None, extra: tuple[str, ...] = ()) -> list[str]:
-    """Every value a message must not show: credential variables, secret-looking storage options
-    (by name, nested dicts included), and user info / query values of any URL among them."""
-    found = {os.environ[v] for v in _ENV_SECRETS if os.environ.get(v)} | set(extra)
-
-    def visit(name: str, value: object) -> None:
-        if isinstance(value, dict):
-            for k, v in value.items():
-                visit(str(k), v)
-        elif isinstance(value, list | tuple):
-            for v in value:
-                visit(name, v)
-        elif isinstance(value, str | int | float) and not isinstance(value, bool):
-            text = str(value)
-            if _SECRET_NAME.search(name):
-                found.add(text)
-            for info in _USERINFO.findall(text):
-                found.update((info, info.split(":", 1)[-1]))
-            if "://" in text:
-                found.update(_QUERY_VALUE.findall(text))
-
-    visit("", storage_options or {})
-    visit("url", url)
-    return sorted((s for s in found if len(s) >= 3), key=len, reverse=True)
-
-
-def _scrub(text: str, secrets: list[str]) -> str:
-    """``text`` without ``secrets`` (as given or URL-quoted), nor any URL's user info or query string."""
-    for s in secrets:
-        text = text.replace(s, "***").replace(quote(s, safe=""), "***")
-    text = re.sub(r"://[^/\s@\"'`]+@", "://***@", text)
-    return re.sub(r"(://[^\s\"'`?]*)\?[^\s\"'`]*", r"\1?***", text)
-
-
-def _first_line(exc: BaseException, secrets: list[str]) -> str:
-    text = _scrub(str(exc), secrets)
-    return text.splitlines()[0][:300] if text.strip() else ""
 
 
 def open_store(url: str, storage_options: dict | None = None):
@@ -115,21 +59,21 @@ def open_store(url: str, storage_options: dict | None = None):
     except ValueError as exc:
         if "Protocol not known" in str(exc) or "not known" in str(exc):
             scheme = url.split("://", 1)[0]
-            raise MmdsError(f"unsupported URL scheme {scheme!r} in {_safe(url)}: use a folder, s3://, gs://, "
+            raise MmdsError(f"unsupported URL scheme {scheme!r} in {safe_url(url)}: use a folder, s3://, gs://, "
                             "hf://datasets/... or another fsspec protocol") from None
-        raise MmdsError(f"{_safe(url)}: {_first_line(exc, _secrets(url, storage_options))}") from None
+        raise MmdsError(f"{safe_url(url)}: {first_line(exc, secrets_of(url, storage_options))}") from None
     except TypeError as exc:  # an option the backend does not take
-        raise MmdsError(f"{_safe(url)}: unsupported --storage-option "
-                        f"({_first_line(exc, _secrets(url, storage_options))})") from None
+        raise MmdsError(f"{safe_url(url)}: unsupported --storage-option "
+                        f"({first_line(exc, secrets_of(url, storage_options))})") from None
     except ImportError as exc:
-        raise MmdsError(f"{_safe(url)}: the backend for this scheme is not installed ({exc.name})") from None
+        raise MmdsError(f"{safe_url(url)}: the backend for this scheme is not installed ({exc.name})") from None
     protocol = fs.protocol if isinstance(fs.protocol, tuple | list) else (fs.protocol,)
     opts = storage_options or {}
     if ("s3" in protocol or "s3a" in protocol) and not opts.get("anon") and not opts.get("key"):
         import botocore.session
 
         if botocore.session.get_session().get_credentials() is None:
-            raise MmdsRuntimeError(f"{_safe(url)}: no S3 credentials found: set AWS_ACCESS_KEY_ID and "
+            raise MmdsRuntimeError(f"{safe_url(url)}: no S3 credentials found: set AWS_ACCESS_KEY_ID and "
                                    "AWS_SECRET_ACCESS_KEY (or AWS_PROFILE), or pass --storage-option anon=true for a "
                                    "public bucket")
     return fs, root.rstrip("/")
@@ -138,41 +82,21 @@ def open_store(url: str, storage_options: dict | None = None):
 def _store_error(exc: BaseException, url: str, storage_options: dict | None = None) -> MmdsError:
     """Backend exceptions -> one line without secrets (see :func:`_secrets`)."""
     name = type(exc).__name__
-    text = _scrub(str(exc), _secrets(url, storage_options))
+    text = scrub(str(exc), secrets_of(url, storage_options))
     first = text.splitlines()[0][:300] if text.strip() else ""
-    full = disk_full(exc, _safe(url), "publish again (it uploads only what is missing)")  # a full folder store
+    full = disk_full(exc, safe_url(url), "publish again (it uploads only what is missing)")  # a full folder store
     if full is not None:
         return full
     if name in ("NoCredentialsError", "PartialCredentialsError") or "Unable to locate credentials" in text:
-        return MmdsRuntimeError(f"{_safe(url)}: no S3 credentials found: set AWS_ACCESS_KEY_ID and "
+        return MmdsRuntimeError(f"{safe_url(url)}: no S3 credentials found: set AWS_ACCESS_KEY_ID and "
                                 "AWS_SECRET_ACCESS_KEY (or AWS_PROFILE)")
     if "InvalidAccessKeyId" in text or "SignatureDoesNotMatch" in text or isinstance(exc, PermissionError):
-        return MmdsRuntimeError(f"{_safe(url)}: access denied: check the credentials and the bucket's permissions")
+        return MmdsRuntimeError(f"{safe_url(url)}: access denied: check the credentials and the bucket's permissions")
     if "NoSuchBucket" in text or (isinstance(exc, FileNotFoundError) and "bucket" in text.lower()):
-        return MmdsRuntimeError(f"{_safe(url)}: the bucket does not exist: create it first")
+        return MmdsRuntimeError(f"{safe_url(url)}: the bucket does not exist: create it first")
     if isinstance(exc, OSError | ConnectionError) or "Could not connect" in text or "EndpointConnection" in name:
-        return MmdsRuntimeError(f"{_safe(url)}: storage unreachable ({name}: {first})")
-    return MmdsRuntimeError(f"{_safe(url)}: {name}: {first}")
-
-
-def _local_error(exc: BaseException, part: Path, dst: Path) -> MmdsRuntimeError | None:
-    """An error writing the download folder (not the store's): a full disk, a permission, ..."""
-    full = disk_full(exc, dst, f"pull again (it resumes from the verified files in {part.name})")
-    if full is not None:
-        return full
-    mine = [os.path.abspath(part), os.path.abspath(dst)]
-    seen = 0
-    while exc is not None and seen < 10:
-        name = getattr(exc, "filename", None) if isinstance(exc, OSError) else None
-        if isinstance(name, str | bytes):
-            f = os.path.abspath(os.fsdecode(name))
-            if any(f == m or f.startswith(m + os.sep) or m.startswith(f + os.sep) for m in mine):
-                if isinstance(exc, PermissionError):
-                    return MmdsRuntimeError(f"cannot write to {f}: permission denied: choose a folder you can write "
-                                            "to (or fix its permissions)")
-                return MmdsRuntimeError(f"cannot write to {f}: {exc.strerror or type(exc).__name__}")
-        exc, seen = exc.__cause__ or exc.__context__, seen + 1
-    return None
+        return MmdsRuntimeError(f"{safe_url(url)}: storage unreachable ({name}: {first})")
+    return MmdsRuntimeError(f"{safe_url(url)}: {name}: {first}")
 
 
 def _is_local(fs) -> bool:
@@ -224,7 +148,7 @@ def publish(src: str | Path, url: str, check: bool = True, storage_options: dict
     t0 = time.perf_counter()
     try:
         if not _is_local(fs) and not fs.exists(root.split("/", 1)[0]):
-            raise MmdsRuntimeError(f"{_safe(url)}: the bucket does not exist: create it first")
+            raise MmdsRuntimeError(f"{safe_url(url)}: the bucket does not exist: create it first")
         have = {p.rsplit("/", 1)[-1]: int(info.get("size", -1))
                 for p, info in fs.find(f"{root}/{OBJECTS}", detail=True).items()} if fs.exists(root) else {}
         todo = {}
@@ -238,13 +162,13 @@ def publish(src: str | Path, url: str, check: bool = True, storage_options: dict
         raise
     except PermissionError as exc:
         if _is_local(fs):  # a folder store: a file mode, not credentials
-            raise MmdsRuntimeError(f"cannot write to {exc.filename or _safe(url)}: permission denied: choose a "
+            raise MmdsRuntimeError(f"cannot write to {exc.filename or safe_url(url)}: permission denied: choose a "
                                    "folder you can write to (or fix its permissions)") from None
         raise _store_error(exc, url, storage_options) from None
     except Exception as exc:  # noqa: BLE001 - backend errors become one line
         raise _store_error(exc, url, storage_options) from None
     sent = sum(man["files"][rel]["size"] for rel in todo.values())
-    return {"url": _safe(url), "files": len(man["files"]), "uploaded_files": len(todo), "uploaded_bytes": sent,
+    return {"url": safe_url(url), "files": len(man["files"]), "uploaded_files": len(todo), "uploaded_bytes": sent,
             "bytes": man["bytes"], "fingerprint": man["fingerprint"], "seconds": round(time.perf_counter() - t0, 2)}
 
 
@@ -277,14 +201,14 @@ def read_manifest(url: str, storage_options: dict | None = None) -> dict:
     fs, root = open_store(url, storage_options)
     try:
         if not fs.exists(f"{root}/{MANIFEST}"):
-            raise MmdsError(f"{_safe(url)} holds no {MANIFEST}: nothing was published there (or the first publish "
+            raise MmdsError(f"{safe_url(url)} holds no {MANIFEST}: nothing was published there (or the first publish "
                             "was interrupted: run `mmds publish` again)")
         data = fs.cat_file(f"{root}/{MANIFEST}", start=0, end=mf.MAX_MANIFEST_BYTES + 1)
     except MmdsError:
         raise
     except Exception as exc:  # noqa: BLE001
         raise _store_error(exc, url, storage_options) from None
-    return mf.parse(data, f"{_safe(url)}/{MANIFEST}")
+    return mf.parse(data, f"{safe_url(url)}/{MANIFEST}")
 
 
 def pull(url: str, dst: str | Path, storage_options: dict | None = None, progress=None) -> dict:
@@ -317,9 +241,9 @@ def _pull_locked(url: str, dst: Path, storage_options: dict | None, progress) ->
     except MmdsError:
         raise
     except OSError as exc:  # the local side: the store's errors were translated in _download
-        raise _local_error(exc, part, dst) or MmdsRuntimeError(
+        raise local_error(exc, part, dst) or MmdsRuntimeError(
             f"cannot write to {dst}: {exc.strerror or type(exc).__name__}") from None
-    return {"url": _safe(url), "out": str(dst.resolve()), "files": len(man["files"]), "bytes": man["bytes"],
+    return {"url": safe_url(url), "out": str(dst.resolve()), "files": len(man["files"]), "bytes": man["bytes"],
             "fingerprint": man["fingerprint"], "seconds": round(time.perf_counter() - t0, 2)}
 
 
@@ -355,11 +279,11 @@ def _download(url: str, storage_options: dict | None, man: dict, part: Path, dst
     except MmdsError:
         raise
     except Exception as exc:  # noqa: BLE001
-        local = _local_error(exc, part, dst)
+        local = local_error(exc, part, dst)
         if local is not None:
             raise local from None
         if isinstance(exc, FileNotFoundError):
-            raise MmdsRuntimeError(f"{_safe(url)}: an object listed in the manifest is missing: the store is "
+            raise MmdsRuntimeError(f"{safe_url(url)}: an object listed in the manifest is missing: the store is "
                                    "incomplete; publish again from the source") from None
         raise _store_error(exc, url, storage_options) from None
 
@@ -368,12 +292,12 @@ def _verify(folder: Path, man: dict, url: str) -> None:
     for rel, f in man["files"].items():
         p = folder / rel
         if mf.name_problem(rel) or not mf.inside(folder, p):  # never read or delete outside the download folder
-            raise MmdsRuntimeError(f"{_safe(url)}: {mf.show(rel)} is not a name inside the dataset: refusing it")
+            raise MmdsRuntimeError(f"{safe_url(url)}: {mf.show(rel)} is not a name inside the dataset: refusing it")
         regular = p.is_file() and not p.is_symlink()
         got = sha256_file(p) if regular else None
         if got != f["sha256"] or p.stat().st_size != f["size"]:
             if regular:
                 p.unlink()  # never keep a file that does not match
-            raise MmdsRuntimeError(f"{_safe(url)}: {rel} does not match the manifest (sha256 {str(got)[:12]}…, "
+            raise MmdsRuntimeError(f"{safe_url(url)}: {rel} does not match the manifest (sha256 {str(got)[:12]}…, "
                                    f"expected {str(f['sha256'])[:12]}…): the published copy is corrupt or was changed; "
                                    "nothing was written to the output folder")

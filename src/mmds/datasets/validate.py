@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmds import fsio
 from mmds.datasets import layout, lerobot_io
 from mmds.datasets.sidecar import read_events, sidecar_path
 
@@ -217,16 +218,11 @@ def repair(root: str | Path) -> dict:
 
 
 def _repair(root: Path) -> dict:
-    from mmds.datasets.collect import CollectConfig, _dataset_meta, _make_env
-
     removed = layout.clean_interrupted(root)
-    saved = layout.state_dir(root) / "collect.json"
     merged: list[int] = []
-    if layout.finished_staged(root) and saved.is_file():
-        cfg = CollectConfig(**json.loads(saved.read_text())["config"])
-        meta = layout.read_mmds_json(root) or _dataset_meta(cfg, _make_env(cfg))
-        meta = {k: v for k, v in meta.items() if k != "episodes"}
-        merged = layout.commit(root, meta, "lerobot" in cfg.format)
+    meta = _commit_meta(root) if layout.finished_staged(root) else None
+    if meta is not None:
+        merged = layout.commit(root, meta, "lerobot" in meta.get("formats", ()))
     rep = validate(root)
     kept = rep.episodes
     if rep.first_bad_episode is not None:
@@ -239,6 +235,21 @@ def _repair(root: Path) -> dict:
             p.unlink()
             removed.append(str(p.relative_to(root)))
     return {"merged": merged, "kept_episodes": kept, "removed": removed, "report": validate(root).to_dict()}
+
+
+def _commit_meta(root: Path) -> dict | None:
+    """The metadata to commit staged episodes with: the dataset's own, else the one its collection
+    saved in ``.mmds/collect.json`` before recording (None: leave them for ``mmds collect --resume``)."""
+    meta = layout.read_mmds_json(root)
+    if meta is None:
+        saved = layout.state_dir(root) / "collect.json"
+        try:
+            meta = json.loads(saved.read_text()).get("dataset") if saved.is_file() else None
+        except (OSError, ValueError, AttributeError):
+            meta = None
+    if not isinstance(meta, dict) or meta.get("format") != layout.DATASET_FORMAT:
+        return None
+    return {k: v for k, v in meta.items() if k != "episodes"}
 
 
 def _truncate(root: Path, keep: int) -> None:
@@ -257,8 +268,8 @@ def _truncate(root: Path, keep: int) -> None:
                 delete_episodes(ds, list(range(keep, ds.meta.total_episodes)), output_dir=new,
                                 repo_id=lerobot_io.REPO_ID)
         meta["episodes"] = meta["episodes"][:keep]
-        layout.write_json_atomic(new / "meta" / "mmds.json", meta)
-        layout.write_json_atomic(layout.state_dir(root) / "swap.json", {"new": str(new)})
+        fsio.write_json_atomic(new / "meta" / "mmds.json", meta)
+        fsio.write_json_atomic(layout.state_dir(root) / "swap.json", {"new": str(new)})
         layout.roll_forward(root)
         if keep == 0:
             for name in layout.LEROBOT_DIRS:
@@ -267,4 +278,4 @@ def _truncate(root: Path, keep: int) -> None:
                 shutil.rmtree(root / name, ignore_errors=True)
     else:
         meta["episodes"] = meta["episodes"][:keep]
-        layout.write_json_atomic(layout.mmds_json_path(root), meta)
+        fsio.write_json_atomic(layout.mmds_json_path(root), meta)

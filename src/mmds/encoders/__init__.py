@@ -70,7 +70,7 @@ def export(encoder: nn.Module, path: str | Path, **extra) -> Path:
     """Write ``encoder`` (built by :func:`build`) to the folder ``path``; ``extra`` goes into encoder.json."""
     from safetensors.torch import save_file
 
-    from mmds.datasets.layout import write_json_atomic
+    from mmds.fsio import write_json_atomic
 
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
@@ -144,7 +144,7 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
     check_config(cfg, cfg_path)
     try:
         enc = build(cfg["arch"], cfg["streams"], tuple(cfg["image_size"]), **cfg.get("kwargs", {}))
-    except (TypeError, ValueError, KeyError, ZeroDivisionError, RuntimeError) as exc:
+    except (TypeError, ValueError, KeyError, ZeroDivisionError, RuntimeError, MmdsError) as exc:
         raise MmdsRuntimeError(f"{cfg_path}: does not describe an encoder mmds builds ({type(exc).__name__}: "
                                f"{str(exc)[:100]})") from None
     try:

@@ -34,6 +34,8 @@ import math
 import torch
 from torch import nn
 
+GOT_DEPTH_CLIP = 5.0  # m: GoT's depth input is clipped here, then scaled to [0, 1] (Depth Matters §3.5)
+
 GOAL = "observation.goal"
 GOAL_SCALE = (0.1, 1.0 / math.pi)  # distance / 10 m, bearing / pi: both about unit range
 FUSIONS = ("early", "parallel", "late")

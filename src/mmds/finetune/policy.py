@@ -24,7 +24,7 @@ def export_policy(run, path: Path) -> Path:
     from safetensors.torch import save_file
 
     from mmds import encoders
-    from mmds.datasets.layout import write_json_atomic
+    from mmds.fsio import write_json_atomic
 
     path.mkdir(parents=True, exist_ok=True)
     agent, src = run.agent, run.source

@@ -41,7 +41,7 @@ def evaluate(cfg: EvalConfig, progress=None) -> dict:
 def prepare_run(cfg: EvalConfig) -> tuple[EvalConfig, list[int]]:
     """Check ``cfg``, claim its run folder (``config.json``) and return the resolved config and its seeds.
     Every mistake visible before training is raised here, before anything is written."""
-    from mmds.datasets.layout import write_json_atomic
+    from mmds.fsio import write_json_atomic
     from mmds.versions import versions
 
     cfg = resolved(cfg)
@@ -69,7 +69,7 @@ def prepare_run(cfg: EvalConfig) -> tuple[EvalConfig, list[int]]:
 
 def finish_run(cfg: EvalConfig, results: list[dict], seconds: float) -> dict:
     """RUN/summary.json and RUN/curves.png over the seeds' results; returns the summary."""
-    from mmds.datasets.layout import write_json_atomic
+    from mmds.fsio import write_json_atomic
 
     summary = summarise(cfg, results, seconds)
     write_json_atomic(Path(cfg.out) / "summary.json", summary)

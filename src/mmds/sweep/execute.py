@@ -44,7 +44,7 @@ def run_job(job: Job, progress: Callable[[int], None] | None = None) -> dict:
     if job.kind == "dataset":
         import dataclasses
 
-        from mmds.datasets.collect import collect
+        from mmds.record import collect
 
         return collect(dataclasses.replace(cfg, resume=Path(cfg.out).exists()), progress=progress)
     if job.kind == "pretrain":
@@ -91,10 +91,10 @@ def stale(job: Job) -> str:
     old = _made_with(job)
     if old is None:
         return ""
-    from mmds.datasets.collect import _RESUME_FIXED
+    from mmds.record.config import RESUME_FIXED
 
     new = job.config.to_dict()
-    for k in _RESUME_FIXED if job.kind == "dataset" else _FIXED["pretrain"]:
+    for k in RESUME_FIXED if job.kind == "dataset" else _FIXED["pretrain"]:
         if k in old and old.get(k) != new.get(k):
             return (f"{job.config.out} was made with {k} = {old.get(k)!r}, the file now says {new.get(k)!r}: "
                     "restore the file, or remove that folder to make it again")
@@ -200,7 +200,7 @@ class RayBackend:
                 check_fits(ray, cpus, gpus, f"run {name}'s resources")
 
         self.ray, self.out, self.token = ray, out, secrets.token_hex(16)
-        from mmds.datasets.layout import write_bytes_atomic
+        from mmds.fsio import write_bytes_atomic
 
         write_bytes_atomic(out / ".mmds" / _TOKEN, self.token.encode())
         self.counter_name = f"mmds-sweep-{self.token}"
@@ -293,7 +293,7 @@ def _stage(name: str, jobs: list[Job], runner, record: dict, bars, unit: str) ->
 
 
 def _stages(sw: Sweep, runner, backend: str, bars, record_to: str = "") -> dict:
-    from mmds.datasets.layout import write_json_atomic
+    from mmds.fsio import write_json_atomic
     from mmds.versions import versions
 
     t0 = time.perf_counter()

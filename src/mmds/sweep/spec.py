@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mmds.errors import MmdsError
+from mmds.values import frames, image_size
 
 TOP = ("name", "description", "out", "seeds", "seed", "resources", "defaults", "datasets", "pretrain", "grid", "runs")
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,79}")
@@ -170,8 +171,6 @@ def _fields(cls, opts: dict, where: str, owned: set[str]) -> dict:
     for k, v in opts.items():
         kind = str(known[k].type)
         if k == "size" and isinstance(v, str):
-            from mmds.cli.common import image_size
-
             h, w = image_size(v)
             v = h if h == w else (h, w)
         elif k == "size" and isinstance(v, list):
@@ -181,15 +180,13 @@ def _fields(cls, opts: dict, where: str, owned: set[str]) -> dict:
         elif "tuple" in kind and isinstance(v, list):
             v = tuple(v)
         elif k in ("frames", "eval_every", "checkpoint_every") and isinstance(v, str):
-            from mmds.cli.common import frames
-
             v = frames(v)
         out[k] = v
     return out
 
 
 def _dataset_job(name: str, opts: dict, root: Path, where: str) -> Job:
-    from mmds.datasets.collect import CollectConfig
+    from mmds.record import CollectConfig
 
     res = _resources(opts.pop("resources", None), where, (1.0, 0.0))
     kw = _fields(CollectConfig, opts, where, _OWNED | {"resume", "backend", "ray_address", "ray_num_cpus",

@@ -1,6 +1,6 @@
 """``mmds collect``'s local workers: W processes on this machine, each with one environment (one
 renderer), pulling episode indices from a queue and staging finished episodes; the parent reports
-progress and commits (see :mod:`mmds.datasets.collect`). ``--backend ray``: :mod:`ray_collect`."""
+progress and commits (see :mod:`mmds.record.collect`). ``--backend ray``: :mod:`mmds.record.ray_actors`."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ import sys
 from pathlib import Path
 
 from mmds.errors import MmdsRuntimeError, is_disk_full
+from mmds.record.config import CollectConfig
+from mmds.record.recorder import EpisodeRecorder
 
 
 def _worker(cfg_dict: dict, root: str, tasks, results, slot: int = 0, n_workers: int = 1) -> None:
     """Worker process: pull episode indices, record them, report frames and finished episodes."""
-    from mmds.datasets.collect import CollectConfig, EpisodeRecorder
-
     _pin_to_core(slot, n_workers)
     try:
         rec = EpisodeRecorder(CollectConfig(**cfg_dict), Path(root))

@@ -1,6 +1,6 @@
 """``mmds collect --backend ray``: episodes as Ray tasks on long-lived recorder actors.
 
-Each actor holds one :class:`~mmds.datasets.collect.EpisodeRecorder` (one environment, one
+Each actor holds one :class:`~mmds.record.recorder.EpisodeRecorder` (one environment, one
 renderer, started once) and records the episode indices the driver sends it, each with seed
 ``seed + index`` exactly as local workers do. Where the actor sees the output folder (a shared
 filesystem: it finds the driver's token file in ``DIR/.mmds/staging``) it stages episodes there
@@ -24,10 +24,10 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from mmds.datasets import layout, lerobot_io
+from mmds import fsio
+from mmds.datasets import layout
 from mmds.errors import MmdsError, MmdsRuntimeError
 
-STAGING = ("auto", "shared", "object-store")
 #: restarts of a recorder actor (a lost node) and re-runs of its episodes, before collection fails
 RETRIES = 4
 _TOKEN = ".ray-driver"
@@ -44,7 +44,8 @@ def _recorder_class(ray):
             from mmds.cluster import Throttled, worker_environment
 
             worker_environment(num_gpus)
-            from mmds.datasets.collect import CollectConfig, EpisodeRecorder
+            from mmds.record.config import CollectConfig
+            from mmds.record.recorder import EpisodeRecorder
 
             marker = Path(root) / ".mmds" / "staging" / _TOKEN
             shared = marker.is_file() and marker.read_text() == token
@@ -88,30 +89,22 @@ def _safe_relative(rel: object) -> Path:
 
 
 def write_returned(root: Path, index: int, files: list) -> None:
-    """Stage episode ``index`` from files returned through the object store (fsynced, then one rename)."""
-    name = layout.episode_name(index)
-    final = layout.staging_dir(root) / name
-    partial = final.with_name(name + ".partial")
+    """Stage episode ``index`` from files returned through the object store (every name checked;
+    the same staging step as a local recorder: fsynced, one rename)."""
     if not isinstance(files, list) or len(files) > _MAX_FILES or \
             not all(isinstance(f, tuple | list) and len(f) == 2 for f in files) or \
             sum(len(b) for _, b in files if isinstance(b, bytes)) > _MAX_BYTES:
         raise MmdsRuntimeError(f"a Ray worker returned an implausible episode {index}")
-    shutil.rmtree(partial, ignore_errors=True)
-    try:
+    with layout.stage_episode(root, index) as stage:
         for rel, data in files:
-            path = partial / _safe_relative(rel)
+            path = stage.path / _safe_relative(rel)
             if not isinstance(data, bytes):
                 raise MmdsRuntimeError(f"a Ray worker returned non-bytes for {rel!r}")
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(data)
-        if not (partial / "episode.json").is_file():
+        if not (stage.path / "episode.json").is_file():
             raise MmdsRuntimeError(f"a Ray worker returned episode {index} without its episode.json")
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    lerobot_io.fsync_tree(partial)
-    os.replace(partial, final)
-    layout.fsync_dir(final.parent)
+        stage.publish()
 
 
 def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | None,
@@ -122,7 +115,7 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
 
     token = secrets.token_hex(16)
     marker = layout.staging_dir(root) / _TOKEN
-    layout.write_bytes_atomic(marker, token.encode())
+    fsio.write_bytes_atomic(marker, token.encode())
     with connected(cfg.ray_address) as ray:  # collect() connected already (sized there): this reuses it
         ray_errors = (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError)
         progress_name = f"mmds-progress-{token}"

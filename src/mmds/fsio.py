@@ -1,0 +1,71 @@
+"""Durable file writes and folder walks, at the bottom of the package (imports nothing of mmds).
+
+Every file that mmds reads back (configs, summaries, manifests, checkpoints, journals) is written
+through :func:`write_bytes_atomic`: whole or not at all, even after kill -9 or a power cut.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+def fsync_dir(path: Path) -> None:
+    """fsync a folder so that a rename in it is durable (best effort: some file systems refuse)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(path: Path) -> None:
+    """fsync every file and folder under ``path`` (before an atomic rename commits it)."""
+    for p in sorted(Path(path).rglob("*"), reverse=True) + [Path(path)]:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def dir_size(path: Path) -> int:
+    """Bytes of the regular files under ``path`` (0 for a missing folder)."""
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+
+
+def write_bytes_atomic(path: Path, data: bytes | memoryview) -> None:
+    """``path`` holds ``data`` whole or its old content: written under a name unique to this process,
+    fsynced, renamed, its folder fsynced (a failure removes the temporary file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """``path`` holds ``data`` (as indented JSON) whole or its old content."""
+    write_bytes_atomic(path, json.dumps(data, indent=2, default=str).encode())
+
+
+def publish_folder(partial: Path, final: Path) -> None:
+    """Make the finished folder ``partial`` appear as ``final`` in one step: every file and folder
+    in it fsynced, one rename, the parent folder fsynced (so the rename survives a power cut)."""
+    fsync_tree(partial)
+    os.replace(partial, final)
+    fsync_dir(final.parent)
