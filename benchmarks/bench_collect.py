@@ -104,7 +104,7 @@ def child(args) -> None:
     import lerobot.datasets.lerobot_dataset  # noqa: F401  (import cost is not part of the measurement)
 
     import mmds.envs.dmc  # noqa: F401
-    import mmds.record.collect  # noqa: F401
+    import mmds.record.driver  # noqa: F401
     from mmds.datasets.mcap_writer import typestore
 
     typestore()

@@ -67,8 +67,8 @@ def test_demo_records_every_stream(tmp_path):
     (["--env", "dmc:cartpole-swimup"], "error: unknown task 'dmc:cartpole-swimup'"),
     (["--cameras", "top"], "error: unknown camera 'top'"),
     (["--modalities", "rgb,lidar"], "error: unknown modality 'lidar'"),
-    (["--size", "0"], "error: image size must be a positive integer"),
-    (["--episodes", "0"], "error: --episodes and --max-steps must be at least 1"),
+    (["--size", "0"], "error: --size: expected N or WxH pixels"),
+    (["--episodes", "0"], "error: --episodes must be at least 1, got 0"),
     (["--pretrain-steps", "0"], "error: --pretrain-steps, --eval-frames, --eval-episodes and --seeds must be"),
 ])
 def test_demo_bad_options_are_one_line_and_write_nothing(tmp_path, args, message):

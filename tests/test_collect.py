@@ -298,9 +298,9 @@ def test_config_file_and_cli_overrides(tmp_path):
 
 @pytest.mark.parametrize(("kwargs", "message"), [
     (dict(format=("hdf5",)), "unknown --format 'hdf5'"),
-    (dict(episodes=0), "--episodes and --max-steps must be at least 1"),
+    (dict(episodes=0), "--episodes must be at least 1, got 0"),
     (dict(policy="/nonexistent/ckpt"), "no policy.json there"),
-    (dict(noise=-1.0), "--noise must be >= 0"),
+    (dict(noise=-1.0), "--noise must be at least 0, got -1.0"),
     (dict(codec="mpeg2"), "unknown video codec 'mpeg2'"),
     (dict(cameras=("top",)), "unknown camera 'top'"),
 ])

@@ -37,7 +37,7 @@ def _mmds(*args, **kw):
     ({"runs": {"a": {"resources": {"cpus": -1}}}}, "cpus must be a number from 0 to 1024"),
     ({"runs": {"a": {"resources": {"tpus": 1}}}}, "unknown key 'tpus'"),
     ({"runs": {"a": {"encoder": "state", "algo": "dqn"}}}, "unknown algorithm 'dqn'"),
-    ({"datasets": {"d": {"episodes": 0}}}, "dataset d: --episodes and --max-steps must be at least 1"),
+    ({"datasets": {"d": {"episodes": 0}}}, "dataset d: episodes must be at least 1, got 0"),
     ({}, "nothing to run"),
 ])
 def test_sweep_file_mistakes_are_named(raw, message, tmp_path):

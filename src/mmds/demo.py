@@ -58,7 +58,7 @@ def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_
     from mmds.versions import versions
 
     out = Path(cfg.out)
-    ccfg = dataclasses.replace(cfg, out=str(out / "dataset"), format=("lerobot", "mcap"), resume=False).validate()
+    ccfg = dataclasses.replace(cfg, out=str(out / "dataset"), format=("lerobot", "mcap"), resume=False).check()
     make_env(cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.size, condition=cfg.condition,
              profile=cfg.profile, events=cfg.events)  # every option checked before anything is deleted
     if out.exists() and any(out.iterdir()):

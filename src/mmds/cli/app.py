@@ -12,22 +12,13 @@ from rich.markup import escape
 from rich.table import Table
 
 from mmds import __version__
-from mmds.cli.common import (
-    ConfigOpt,
-    JsonOpt,
-    console,
-    csv,
-    emit,
-    frames,
-    image_size,
-    options,
-    out,
-    storage_options,
-    warn,
-)
+from mmds.cli.common import ConfigFileOpt, ConfigOpt, JsonOpt, console, emit, out, warn
 from mmds.cli.common import main as _main
 from mmds.cli.progress import LazyBar
+from mmds.config import command
 from mmds.errors import MmdsError
+from mmds.record.config import CollectConfig
+from mmds.values import csv, frames, image_size, storage_options
 
 app = typer.Typer(
     name="mmds",
@@ -80,8 +71,8 @@ def demo(
     config: ConfigOpt = "",
 ) -> None:
     """The pipeline on small budgets: collect, view, pretrain a2c, eval it frozen vs scratch, report."""
-    from mmds.datasets.collect import CollectConfig
     from mmds.demo import PipelineBudget, run_demo
+    from mmds.record import CollectConfig
 
     if min(pretrain_steps, seeds, eval_episodes, frames(eval_frames)) < 1:
         raise MmdsError("--pretrain-steps, --eval-frames, --eval-episodes and --seeds must be at least 1")
@@ -123,69 +114,14 @@ def demo(
     out.print(f"next:          mmds info {summary['dataset']}")
 
 
-@app.command()
-def collect(
-    env: Annotated[str, typer.Option(help="Task id, dmc:<domain>-<task> or nav:pointgoal (see `mmds envs`).")]
-    = "dmc:cartpole-swingup",
-    modalities: Annotated[str, typer.Option(help="Comma-separated: rgb,depth,segmentation,events,state.")]
-    = "rgb,depth,state",
-    cameras: Annotated[str, typer.Option(help="Comma-separated camera names or ids (default: the task's usual one).")]
-    = "",
-    size: Annotated[str, typer.Option(help="Image size: N or WxH pixels (default 84; nav 160x128).",
-                                      show_default=False)] = "",
-    env_option: Annotated[list[str], typer.Option("--env-option", help="Task option key=value (repeatable; nav: "
-                                                  "layouts=train|test, collision=terminate|count, "
-                                                  "actions=continuous|discrete, arena=14x8, ...).")] = [],  # noqa: B006
-    episodes: Annotated[int, typer.Option(help="Episodes to record (the total, when resuming).")] = 10,
-    max_steps: Annotated[int, typer.Option("--max-steps", help="Recorded frames per episode.")] = 100,
-    policy: Annotated[str, typer.Option(help="random, ou (Ornstein-Uhlenbeck), expert (nav: shortest-path "
-                                        "follower) or a policy checkpoint folder.")] = "random",
-    noise: Annotated[float, typer.Option(help="Gaussian action noise, std as a fraction of the action half-range.")]
-    = 0.0,
-    condition: Annotated[str, typer.Option(help="normal, midnight, dazzling, noisy, occlusion (or a+b).")] = "normal",
-    seed: Annotated[int, typer.Option(help="Base seed: episode i uses seed + i.")] = 0,
-    format: Annotated[str, typer.Option("--format", help="lerobot, mcap or lerobot,mcap.")] = "lerobot",
-    workers: Annotated[int, typer.Option(help="Worker processes (one renderer each); Ray actors with --backend ray.")]
-    = 1,
-    backend: Annotated[str, typer.Option(help="local (this machine's processes) or ray (a Ray cluster; the "
-                                         "ray extra).")] = "local",
-    ray_address: Annotated[str, typer.Option("--ray-address", help="ray: auto (the cluster `ray start` left here, or "
-                                             "RAY_ADDRESS), HOST:PORT, or empty for a private local Ray.")] = "",
-    ray_num_cpus: Annotated[float, typer.Option("--ray-num-cpus", help="ray: CPUs per worker.")] = 1.0,
-    ray_num_gpus: Annotated[float, typer.Option("--ray-num-gpus", help="ray: GPUs per worker (EGL rendering on "
-                                                "it).")] = 0.0,
-    ray_staging: Annotated[str, typer.Option("--ray-staging", help="ray: auto, shared (--out on every node) or "
-                                             "object-store (episodes return to the driver).")] = "auto",
-    out_dir: Annotated[str, typer.Option("--out", help="Output dataset folder (new, or with --resume).")]
-    = "data/cartpole",
-    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted collection in --out.")] = False,
-    profile: Annotated[str, typer.Option(help="Visual profile: fast or standard.")] = "fast",
-    events: Annotated[str, typer.Option(help="Event-simulator preset (see `mmds envs`).")] = "carla-default",
-    event_tensor: Annotated[bool, typer.Option("--event-tensor", help="Also store the event voxel grids "
-                                               "(raw events always go to the sidecar).")] = False,
-    codec: Annotated[str, typer.Option(help="RGB video codec: h264 (fast on CPU), libsvtav1 or hevc.")] = "h264",
-    rgb_storage: Annotated[str, typer.Option("--rgb-storage", help="video, or image (lossless PNG).")] = "video",
-    writer: Annotated[str, typer.Option(help="LeRobot writer: fast (same files, ~2x less CPU) or lerobot "
-                                        "(LeRobotDataset.add_frame/save_episode).")] = "fast",
-    config: ConfigOpt = "",
-    as_json: JsonOpt = False,
-) -> None:
+@app.command(name="collect")
+@command(CollectConfig)
+def collect_(cfg: CollectConfig, config: ConfigFileOpt = "", as_json: JsonOpt = False) -> None:
     """Record multi-modal episodes to a LeRobot v3 dataset and/or ROS 2 MCAP files (crash-safe, parallel)."""
-    from mmds.datasets.collect import CollectConfig
-    from mmds.datasets.collect import collect as run_collect
+    from mmds.record import collect
 
-    hw = image_size(size) if size else ((128, 160) if env.startswith("nav:") else (84, 84))
-    values = {"env": env, "modalities": csv(modalities), "cameras": csv(cameras) or None,
-              "size": hw[0] if hw[0] == hw[1] else hw, "env_options": options(env_option),
-              "episodes": episodes, "max_steps": max_steps, "policy": policy, "noise": noise,
-              "condition": condition, "seed": seed, "format": csv(format), "workers": workers, "out": out_dir,
-              "resume": resume, "profile": profile, "events": events, "event_tensor": event_tensor,
-              "codec": codec, "rgb_storage": rgb_storage, "writer": writer, "backend": backend,
-              "ray_address": ray_address, "ray_num_cpus": ray_num_cpus, "ray_num_gpus": ray_num_gpus,
-              "ray_staging": ray_staging}
-    cfg = CollectConfig(**values)
     with LazyBar(cfg.episodes * cfg.max_steps, "frames", "collecting", console, rate=True) as advance:
-        summary = run_collect(cfg, progress=advance)
+        summary = collect(cfg, progress=advance)
     if as_json:
         return emit(summary)
     out.print(f"[bold green]collected[/] {summary['new_episodes']} new episodes ({summary['episodes']} in all), "

@@ -12,9 +12,7 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tomllib
 import traceback
-from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -22,32 +20,13 @@ from rich.console import Console
 from rich.markup import escape
 
 from mmds.errors import MmdsError, MmdsRuntimeError, disk_full
+from mmds.userfiles import read_config_file
 
 console = Console(stderr=True, soft_wrap=True)
 out = Console(soft_wrap=True)
 
 
 # ---- --config FILE ------------------------------------------------------------------------------
-def read_config_file(path: str | Path) -> dict:
-    """A YAML or TOML mapping of option names to values."""
-    p = Path(path)
-    if not p.is_file():
-        raise MmdsError(f"--config {p}: no such file")
-    try:
-        text = p.read_text()
-        if p.suffix == ".toml":
-            data = tomllib.loads(text)
-        else:
-            import yaml
-
-            data = yaml.safe_load(text) or {}
-    except Exception as exc:  # noqa: BLE001 - yaml / toml / decode errors
-        raise MmdsError(f"--config {p}: cannot parse ({str(exc).splitlines()[0] if str(exc) else exc})") from None
-    if not isinstance(data, dict):
-        raise MmdsError(f"--config {p}: expected a mapping of option names to values")
-    return data
-
-
 def _load_config(ctx: typer.Context, param, value: str) -> str:
     """Eager ``--config`` callback: the file's values become the command's defaults (so any option
     given on the command line wins). Keys are the option names (``max-steps`` or ``max_steps``)."""
@@ -88,6 +67,10 @@ def _load_config(ctx: typer.Context, param, value: str) -> str:
 ConfigOpt = Annotated[str, typer.Option("--config", is_eager=True, callback=_load_config,
                                         help="YAML or TOML file with any of these options (names as here); options "
                                         "given on the command line win.")]
+#: ``--config FILE`` of a command built with :func:`mmds.config.command`: the file is read into the
+#: command's config (options given on the command line win), with the config's own checks
+ConfigFileOpt = Annotated[str, typer.Option("--config", help="YAML or TOML file with any of these options (names "
+                                            "as here, - or _); options given on the command line win.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout (for scripts).")]
 
 

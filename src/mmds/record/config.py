@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 
+from mmds.cluster import check_address, check_backend, require_ray
+from mmds.config import CSV, KV, SIZE, check_fields, opt, to_dict
 from mmds.datasets import lerobot_io
 from mmds.datasets.features import RGB_STORAGE
 from mmds.errors import MmdsError
@@ -23,58 +24,61 @@ RESUME_FIXED = ("env", "env_options", "modalities", "cameras", "size", "max_step
 
 @dataclass
 class CollectConfig:
-    """Options of ``mmds collect`` (same names on the command line and in ``--config`` files)."""
+    """Options of ``mmds collect``: the command line, ``--config`` files, sweep files and
+    ``--resume`` all build it with :func:`mmds.config.from_dict`."""
 
-    env: str = "dmc:cartpole-swingup"
-    modalities: tuple[str, ...] = ("rgb", "depth", "state")
-    cameras: tuple[str, ...] | None = None
-    size: int = 84
-    episodes: int = 10
-    max_steps: int = 100
-    policy: str = "random"
-    noise: float = 0.0
-    condition: str = "normal"
-    seed: int = 0
-    format: tuple[str, ...] = ("lerobot",)
-    workers: int = 1
-    out: str = "data/cartpole"
-    resume: bool = False
-    profile: str = "fast"
-    events: str = "carla-default"
-    event_repr: str = "voxel"
-    event_tensor: bool = False
-    codec: str = "h264"
-    rgb_storage: str = "video"
-    writer: str = "fast"
-    action_repeat: int | None = None
-    event_subframes: bool = False
-    occlusion: float | None = None
-    env_options: dict = field(default_factory=dict)  # task options (nav: layouts, collision, actions, ...)
-    backend: str = "local"  # local (processes on this machine) or ray (mmds.record.ray_actors)
-    ray_address: str = ""  # ray: auto, HOST:PORT, or empty for a private local Ray
-    ray_num_cpus: float = 1.0  # ray: CPUs per recorder actor
-    ray_num_gpus: float = 0.0  # ray: GPUs per recorder actor (EGL rendering on it)
-    ray_staging: str = "auto"  # ray: auto | shared (DIR on every node) | object-store
-    extra: dict = field(default_factory=dict)
+    LABEL = "`mmds collect`"
 
-    def validate(self) -> CollectConfig:
-        if self.episodes < 1 or self.max_steps < 1:
-            raise MmdsError("--episodes and --max-steps must be at least 1")
-        if self.workers < 1:
-            raise MmdsError(f"--workers must be at least 1, got {self.workers}")
-        from mmds.cluster import check_backend
+    env: str = opt("dmc:cartpole-swingup", "Task id, dmc:<domain>-<task> or nav:pointgoal (see `mmds envs`).")
+    modalities: tuple[str, ...] = opt(("rgb", "depth", "state"), "Comma-separated: rgb,depth,segmentation,events,"
+                                      "state.")
+    cameras: tuple[str, ...] | None = opt(None, "Comma-separated camera names or ids (default: the task's usual "
+                                          "one).")
+    size: int | tuple[int, int] | None = opt(None, "Image size: N or WxH pixels (default: the task family's, 84; "
+                                             "nav 160x128).", kind=SIZE)
+    episodes: int = opt(10, "Episodes to record (the total, when resuming).", bounds=(1, 10_000_000))
+    max_steps: int = opt(100, "Recorded frames per episode.", bounds=(1, 1_000_000))
+    policy: str = opt("random", "random, ou (Ornstein-Uhlenbeck), expert (nav: shortest-path follower) or a "
+                      "policy checkpoint folder.")
+    noise: float = opt(0.0, "Gaussian action noise, std as a fraction of the action half-range.", bounds=(0, None))
+    condition: str = opt("normal", "normal, midnight, dazzling, noisy, occlusion (or a+b).")
+    seed: int = opt(0, "Base seed: episode i uses seed + i.")
+    format: tuple[str, ...] = opt(("lerobot",), "lerobot, mcap or lerobot,mcap.", kind=CSV)
+    workers: int = opt(1, "Worker processes (one renderer each); Ray actors with --backend ray.", bounds=(1, 4096))
+    out: str = opt("data/cartpole", "Output dataset folder (new, or with --resume).")
+    resume: bool = opt(False, "Continue an interrupted collection in --out.")
+    profile: str = opt("fast", "Visual profile: fast or standard.")
+    events: str = opt("carla-default", "Event-simulator preset (see `mmds envs`).")
+    event_repr: str = opt("voxel", "Event tensor: voxel (B x H x W grid) or frame (2 x H x W).")
+    event_tensor: bool = opt(False, "Also store the event tensors (raw events always go to the sidecar).")
+    codec: str = opt("h264", "RGB video codec: h264 (fast on CPU), libsvtav1 or hevc.")
+    rgb_storage: str = opt("video", "video, or image (lossless PNG).")
+    writer: str = opt("fast", "LeRobot writer: fast (same files, ~2x less CPU) or lerobot "
+                      "(LeRobotDataset.add_frame/save_episode).")
+    action_repeat: int | None = opt(None, "Physics steps per action (default: the task's usual, cartpole 8).",
+                                    bounds=(1, 1000))
+    event_subframes: bool = opt(False, "Also render inside the action repeat, for finer event timing.")
+    occlusion: float | None = opt(None, "Masked area ratio of the occlusion condition (default 0.2).",
+                                  bounds=(0, 1))
+    env_options: dict = opt({}, "Task option key=value (repeatable; nav: layouts=train|test, "
+                            "collision=terminate|count, actions=continuous|discrete, arena=14x8, ...).", kind=KV,
+                            flag="--env-option")
+    backend: str = opt("local", "local (this machine's processes) or ray (a Ray cluster; the ray extra).")
+    ray_address: str = opt("", "ray: auto (the cluster `ray start` left here, or RAY_ADDRESS), HOST:PORT, or "
+                           "empty for a private local Ray.")
+    ray_num_cpus: float = opt(1.0, "ray: CPUs per worker.", bounds=(0, 1024))
+    ray_num_gpus: float = opt(0.0, "ray: GPUs per worker (EGL rendering on it).", bounds=(0, 1024))
+    ray_staging: str = opt("auto", "ray: auto, shared (--out on every node) or object-store (episodes return to "
+                           "the driver).")
 
+    def check(self) -> CollectConfig:
+        """Every mistake visible without building the environment, as one-line errors."""
+        check_fields(self)
         check_backend(self.backend)
         if self.backend == "ray":
-            from mmds.cluster import require_ray
-
             require_ray()
             if self.ray_staging not in STAGING:
                 raise MmdsError(f"unknown --ray-staging {self.ray_staging!r}: choose auto, shared or object-store")
-            if self.ray_num_cpus < 0 or self.ray_num_gpus < 0:
-                raise MmdsError("--ray-num-cpus and --ray-num-gpus must be at least 0")
-            from mmds.cluster import check_address
-
             check_address(self.ray_address)
         if self.codec not in lerobot_io.CODECS:
             raise MmdsError(f"unknown video codec {self.codec!r}: choose one of {', '.join(lerobot_io.CODECS)}")
@@ -87,7 +91,16 @@ class CollectConfig:
             raise MmdsError(f"unknown --format {bad[0] if bad else ''!r}: choose lerobot, mcap or lerobot,mcap")
         return self
 
+    def resolved(self) -> CollectConfig:
+        """This config with the task family's image size in place of None (what datasets record)."""
+        if self.size is not None:
+            return self
+        return replace(self, size=default_size(self.env))
+
     def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d.pop("extra")
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+        return to_dict(self)
+
+
+def default_size(env: str) -> int | tuple[int, int]:
+    """The image size of a task family: 84 (dm_control, DrQ); nav 128 x 160 (Depth Matters)."""
+    return (128, 160) if str(env).startswith("nav:") else 84

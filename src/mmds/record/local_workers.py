@@ -1,6 +1,6 @@
 """``mmds collect``'s local workers: W processes on this machine, each with one environment (one
 renderer), pulling episode indices from a queue and staging finished episodes; the parent reports
-progress and commits (see :mod:`mmds.record.collect`). ``--backend ray``: :mod:`mmds.record.ray_actors`."""
+progress and commits (see :mod:`mmds.record.driver`). ``--backend ray``: :mod:`mmds.record.ray_actors`."""
 
 from __future__ import annotations
 
@@ -11,6 +11,9 @@ import queue
 import sys
 from pathlib import Path
 
+from mmds.config import from_dict
+from mmds.datasets.mcap_writer import warm_up
+from mmds.envs import renderer
 from mmds.errors import MmdsRuntimeError, is_disk_full
 from mmds.record.config import CollectConfig
 from mmds.record.recorder import EpisodeRecorder
@@ -20,7 +23,7 @@ def _worker(cfg_dict: dict, root: str, tasks, results, slot: int = 0, n_workers:
     """Worker process: pull episode indices, record them, report frames and finished episodes."""
     _pin_to_core(slot, n_workers)
     try:
-        rec = EpisodeRecorder(CollectConfig(**cfg_dict), Path(root))
+        rec = EpisodeRecorder(from_dict(CollectConfig, cfg_dict, check=False), Path(root))
         while True:
             try:
                 index = tasks.get_nowait()
@@ -57,8 +60,6 @@ def warm_imports(cfg) -> None:
     if "lerobot" in cfg.format:
         import lerobot.datasets.lerobot_dataset  # noqa: F401
     if "mcap" in cfg.format:
-        from mmds.datasets.mcap_writer import warm_up
-
         warm_up()
 
 
@@ -66,8 +67,6 @@ def run_parallel(cfg, root: Path, todo: list[int], progress, on_episode) -> None
     # fork: workers inherit the imported libraries (lerobot + torch take seconds to import). Only
     # safe while this process has no OpenGL context (environments render lazily; the CLI's parent
     # never renders); otherwise spawn fresh interpreters.
-    from mmds.envs import renderer
-
     fork_ok = sys.platform.startswith("linux") and not renderer.gl_context_opened
     ctx = mp.get_context("fork" if fork_ok else "spawn")
     tasks, results = ctx.Queue(), ctx.Queue()

@@ -25,8 +25,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mmds import fsio
+from mmds.cluster import Throttled, connected, counter, drain, worker_environment
+from mmds.config import from_dict
 from mmds.datasets import layout
 from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.record.config import CollectConfig
 
 #: restarts of a recorder actor (a lost node) and re-runs of its episodes, before collection fails
 RETRIES = 4
@@ -41,10 +44,7 @@ def _recorder_class(ray):
         """One environment on one Ray worker; ``record(i)`` stages episode ``i``."""
 
         def __init__(self, cfg_dict: dict, root: str, token: str, staging: str, counter: str, num_gpus: float):
-            from mmds.cluster import Throttled, worker_environment
-
-            worker_environment(num_gpus)
-            from mmds.record.config import CollectConfig
+            worker_environment(num_gpus)  # the GPU's EGL device is chosen before MuJoCo loads: imports after it
             from mmds.record.recorder import EpisodeRecorder
 
             marker = Path(root) / ".mmds" / "staging" / _TOKEN
@@ -55,7 +55,7 @@ def _recorder_class(ray):
             self.shared = shared and staging != "object-store"
             self.root = Path(root) if self.shared else Path(tempfile.mkdtemp(prefix="mmds-ray-"))
             self.progress = Throttled(ray.get_actor(counter))
-            self.rec = EpisodeRecorder(CollectConfig(**cfg_dict), self.root)
+            self.rec = EpisodeRecorder(from_dict(CollectConfig, cfg_dict, check=False), self.root)
 
         def record(self, index: int) -> dict:
             try:
@@ -111,8 +111,6 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
             on_episode: Callable[[dict], None]) -> int:
     """Record ``todo`` on ``cfg.workers`` Ray actors; every episode ends staged under ``root``.
     Returns the number of Ray nodes that recorded episodes."""
-    from mmds.cluster import connected, counter, drain
-
     token = secrets.token_hex(16)
     marker = layout.staging_dir(root) / _TOKEN
     fsio.write_bytes_atomic(marker, token.encode())

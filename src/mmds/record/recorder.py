@@ -10,25 +10,26 @@ from pathlib import Path
 
 import numpy as np
 
+from mmds import envs
 from mmds.datasets import layout, lerobot_io
 from mmds.datasets.episode_writer import FastEpisodeDataset
 from mmds.datasets.features import lerobot_features, to_frame
+from mmds.datasets.mcap_writer import EpisodeMcapWriter, joint_layout
 from mmds.datasets.sidecar import write_events
+from mmds.policies import make_policy, n_discrete
 from mmds.record.config import CollectConfig
 
 
 def make_env(cfg: CollectConfig):
-    from mmds.envs import make_env
-
-    return make_env(cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.size,
+    """The environment of ``cfg`` (its GL context opens on the first render)."""
+    return envs.make_env(cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.resolved().size,
                     condition=cfg.condition, seed=cfg.seed, action_repeat=cfg.action_repeat,
                     profile=cfg.profile, events=cfg.events, event_repr=cfg.event_repr,
                     event_subframes=cfg.event_subframes, occlusion=cfg.occlusion, env_options=dict(cfg.env_options))
 
 
 def dataset_features(cfg: CollectConfig, env) -> dict:
-    from mmds.policies import n_discrete
-
+    """The LeRobot features of ``cfg``'s dataset (``t_ns``: the frame's simulation time, ns)."""
     action_dim = 1 if n_discrete(env.action_space) else env.action_space.shape[0]  # a discrete action: its index
     feats = lerobot_features(env.spec_streams, action_dim, cfg.rgb_storage, cfg.event_tensor)
     feats["t_ns"] = {"dtype": "int64", "shape": (1,), "names": None}
@@ -39,9 +40,7 @@ class EpisodeRecorder:
     """Runs and writes episodes for one worker (one environment, one renderer)."""
 
     def __init__(self, cfg: CollectConfig, root: Path, env=None):
-        from mmds.datasets.mcap_writer import joint_layout
-        from mmds.policies import make_policy
-
+        cfg = cfg.resolved()
         self.cfg, self.root = cfg, Path(root)
         self.env = env if env is not None else make_env(cfg)
         self.policy = make_policy(cfg.policy, self.env.action_space, cfg.noise, env=self.env)
@@ -80,8 +79,6 @@ class EpisodeRecorder:
 
     def _writers(self, folder: Path, index: int):
         """(LeRobot writer or None, MCAP writer or None) of episode ``index`` in ``folder``."""
-        from mmds.datasets.mcap_writer import EpisodeMcapWriter
-
         cfg, env = self.cfg, self.env
         name = layout.episode_name(index)
         lr = self._lerobot_writer(folder / "lerobot") if "lerobot" in cfg.format else None

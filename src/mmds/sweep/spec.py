@@ -32,7 +32,9 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mmds.config import from_dict
 from mmds.errors import MmdsError
+from mmds.record.config import CollectConfig
 from mmds.values import frames, image_size
 
 TOP = ("name", "description", "out", "seeds", "seed", "resources", "defaults", "datasets", "pretrain", "grid", "runs")
@@ -186,18 +188,9 @@ def _fields(cls, opts: dict, where: str, owned: set[str]) -> dict:
 
 
 def _dataset_job(name: str, opts: dict, root: Path, where: str) -> Job:
-    from mmds.record import CollectConfig
-
     res = _resources(opts.pop("resources", None), where, (1.0, 0.0))
-    kw = _fields(CollectConfig, opts, where, _OWNED | {"resume", "backend", "ray_address", "ray_num_cpus",
-                                                       "ray_num_gpus", "ray_staging"})
-    cfg = CollectConfig(**kw, out=str(root / "datasets" / name))
-    try:
-        cfg.validate()
-    except MmdsError as exc:
-        raise MmdsError(f"{where}: {exc}") from None
-    except (TypeError, ValueError, AttributeError) as exc:
-        raise MmdsError(f"{where}: an option has a value of the wrong type ({exc})") from None
+    owned = (*_OWNED, "resume", "backend", "ray_address", "ray_num_cpus", "ray_num_gpus", "ray_staging")
+    cfg = from_dict(CollectConfig, opts, where, owned=owned, out=str(root / "datasets" / name))
     return Job("dataset", name, cfg, max(res[0], float(cfg.workers)), res[1])
 
 

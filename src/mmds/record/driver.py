@@ -16,11 +16,16 @@ import time
 from pathlib import Path
 
 from mmds import fsio
+from mmds.cluster import check_fits, connected
+from mmds.config import from_dict
 from mmds.datasets import layout, lerobot_io
 from mmds.datasets.writelock import dataset_writer
+from mmds.envs import renderer
 from mmds.errors import MmdsError, MmdsRuntimeError, is_disk_full
+from mmds.policies import make_policy
 from mmds.record.config import RESUME_FIXED, CollectConfig
 from mmds.record.local_workers import os_error_message, run_parallel, warm_imports
+from mmds.record.ray_actors import run_ray
 from mmds.record.recorder import EpisodeRecorder, dataset_features, make_env
 from mmds.versions import versions
 
@@ -35,7 +40,7 @@ def _prepare(cfg: CollectConfig, root: Path) -> list[int]:
         if not cfg.resume:
             raise MmdsError(f"output folder {root} already holds a collection: add --resume to continue it, "
                             "or choose a new --out")
-        old = json.loads(saved.read_text())["config"]
+        old = _saved_config(saved)
         new = cfg.to_dict()
         for key in RESUME_FIXED:
             if old.get(key) != new.get(key):
@@ -44,6 +49,21 @@ def _prepare(cfg: CollectConfig, root: Path) -> list[int]:
         layout.clean_interrupted(root)
     done = {e["episode_index"] for e in layout.committed_episodes(root)} | set(layout.finished_staged(root))
     return [i for i in range(cfg.episodes) if i not in done]
+
+
+def _saved_config(saved: Path) -> dict:
+    """The options a collection was started with (``.mmds/collect.json``), read as a
+    :class:`CollectConfig` would be (a damaged or mistyped file is one line)."""
+    try:
+        data = json.loads(saved.read_text())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise MmdsRuntimeError(f"{saved}: not readable JSON ({type(exc).__name__}): it was damaged; start a new "
+                               "--out") from None
+    config = data.get("config") if isinstance(data, dict) else None
+    try:
+        return from_dict(CollectConfig, config, str(saved), check=False).to_dict()
+    except MmdsError as exc:
+        raise MmdsRuntimeError(f"{exc}: it was damaged or written by hand; start a new --out") from None
 
 
 def dataset_meta(cfg: CollectConfig, env) -> dict:
@@ -59,23 +79,19 @@ def _software_render_threads() -> None:
     """Rasterise in the rendering thread: for images this small, llvmpipe's helper threads cost more
     than they give (measured +15% frames/s with 1 worker, and workers stop competing for cores).
     Only before this process opens its first GL context; a user's ``LP_NUM_THREADS`` wins."""
-    from mmds.envs import renderer
-
     if not renderer.gl_context_opened:
         os.environ.setdefault("LP_NUM_THREADS", "0")
 
 
 def collect(cfg: CollectConfig, progress=None) -> dict:
     """Record ``cfg.episodes`` episodes into ``cfg.out`` (resuming if asked); returns the summary."""
-    cfg.validate()
+    cfg = cfg.check().resolved()
     _software_render_threads()
     if cfg.backend == "local":
         warm_imports(cfg)  # Ray's workers import for themselves
     root = Path(cfg.out)
     t0 = time.perf_counter()
     probe = make_env(cfg)  # validates every env option before anything touches the disk
-    from mmds.policies import make_policy
-
     make_policy(cfg.policy, probe.action_space, cfg.noise, env=probe)
     try:
         with _ray_connection(cfg), dataset_writer(root, "mmds collect"):
@@ -91,8 +107,6 @@ def _ray_connection(cfg: CollectConfig):
     if cfg.backend != "ray":
         yield None
         return
-    from mmds.cluster import check_fits, connected
-
     with connected(cfg.ray_address, local_cpus=max(cfg.workers, int(cfg.ray_num_cpus * cfg.workers + 0.999))) as ray:
         check_fits(ray, cfg.ray_num_cpus, cfg.ray_num_gpus, "a recorder (--ray-num-cpus / --ray-num-gpus)")
         yield ray
@@ -123,8 +137,6 @@ def _record(cfg: CollectConfig, root: Path, probe, t0: float, progress) -> dict:
             for i in todo:
                 on_episode(rec.record(i, progress))
         elif todo and cfg.backend == "ray":
-            from mmds.record.ray_actors import run_ray
-
             nodes = run_ray(cfg, root, todo, progress, on_episode)
         elif todo:
             run_parallel(cfg, root, todo, progress, on_episode)
