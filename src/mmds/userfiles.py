@@ -6,8 +6,6 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-import yaml
-
 from mmds.errors import MmdsError
 
 
@@ -21,6 +19,8 @@ def read_config_file(path: str | Path) -> dict:
         if p.suffix == ".toml":
             data = tomllib.loads(text)
         else:
+            import yaml  # only when a file is read: PyYAML adds ~0.15 s to every command's start
+
             data = yaml.safe_load(text) or {}
     except Exception as exc:  # noqa: BLE001 - yaml / toml / decode errors
         raise MmdsError(f"--config {p}: cannot parse ({str(exc).splitlines()[0] if str(exc) else exc})") from None

@@ -85,6 +85,14 @@ def warn(warnings: list[str]) -> None:
         console.print(f"[bold yellow]warning:[/] {escape(w)}")
 
 
+def spread_text(fs: dict) -> str:
+    """The pretraining summary's feature-spread figures in one line (red when collapsed)."""
+    colour = "red" if fs["collapsed"] or fs["offset_dominated"] else "green"
+    return (f"feature spread [bold {colour}]{fs['relative']:.3g}x[/] the fresh encoder's, direction "
+            f"{fs['relative_direction']:.3g}x, on {fs['frames']} frames of {fs['on']} (collapse below 0.1x)"
+            + (", COLLAPSED" if fs["collapsed"] else ""))
+
+
 # ---- entry point --------------------------------------------------------------------------------
 def _error(message: str, code: int, debug: bool) -> None:
     if debug:

@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 
 from mmds.errors import MmdsError
-from mmds.finetune.config import ALGOS, EVAL_SEED_OFFSET, MODES, EvalConfig, agent_config, check, resolved  # noqa: F401
+from mmds.finetune.config import EvalConfig, agent_config, check, resolved
 from mmds.finetune.observe import resolve
-from mmds.finetune.records import label, load_curves, plot_curves, summarise  # noqa: F401
+from mmds.finetune.records import plot_curves, summarise
 
 
 def evaluate(cfg: EvalConfig, progress=None) -> dict:

@@ -6,8 +6,6 @@ from dataclasses import dataclass, replace
 
 from mmds.cluster import check_address, check_backend, require_ray
 from mmds.config import CSV, KV, SIZE, check_fields, opt, to_dict
-from mmds.datasets import lerobot_io
-from mmds.datasets.features import RGB_STORAGE
 from mmds.errors import MmdsError
 
 FORMATS = ("lerobot", "mcap")
@@ -73,6 +71,9 @@ class CollectConfig:
 
     def check(self) -> CollectConfig:
         """Every mistake visible without building the environment, as one-line errors."""
+        from mmds.datasets import lerobot_io  # here, not at the top: the CLI builds its options from this
+        from mmds.datasets.features import RGB_STORAGE  # module, and `mmds --help` should not load NumPy
+
         check_fields(self)
         check_backend(self.backend)
         if self.backend == "ray":
