@@ -17,11 +17,11 @@ from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.datasets.validate import validate
 from mmds.errors import MmdsError
 from mmds.rosimport import align
-from mmds.rosimport.importer import ImportConfig, import_bags
+from mmds.rosimport.config import ImportConfig
+from mmds.rosimport.importer import import_bags
 from mmds_testutil import bag_messages, evt3_reference, find_testdata
 
 DATA = find_testdata()
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared/testdata not found (set MMDS_TESTDATA)")
 
 
 def _mmds(*args, timeout=300):
@@ -49,7 +49,6 @@ def test_alignment_functions_by_hand():
 
 
 # ---- real event recordings --------------------------------------------------------------------
-@needs_data
 def test_evt3_bag_imports_from_the_cli_with_the_independent_decoders_events(tmp_path):
     out = tmp_path / "evt3"
     r = _mmds("import", DATA / "evt3_ros1.bag", "--fps", 30, "--out", out)
@@ -81,7 +80,6 @@ def test_evt3_bag_imports_from_the_cli_with_the_independent_decoders_events(tmp_
     assert r.returncode == 0 and "events.event_camera" in r.stdout
 
 
-@needs_data
 def test_libcaer_bag_imports_with_every_event_across_the_rollover(tmp_path):
     import struct
 
@@ -99,7 +97,6 @@ def test_libcaer_bag_imports_with_every_event_across_the_rollover(tmp_path):
     assert validate(tmp_path / "caer").ok
 
 
-@needs_data
 def test_sensor_msgs_mcap_bag_dummy_images_are_refused_or_left_out(tmp_path):
     bag = DATA / "sensor_msgs_ros2_mcap"
     with pytest.raises(MmdsError, match=r"topic /test/sensor_msgs/compressed_image: cannot decode the 'jpeg' image "
@@ -350,7 +347,7 @@ def test_failed_import_leaves_nothing_and_errors_are_one_line(tmp_path):
 
 
 def test_option_map_and_bag_mismatch_errors_name_the_fix(tmp_path):
-    from mmds.cli.common import image_size as _image_size
+    from mmds.values import image_size as _image_size
 
     bag = tmp_path / "bag"
     _write_bag(bag, bursts=((1.0, 2.0),))
@@ -365,7 +362,7 @@ def test_option_map_and_bag_mismatch_errors_name_the_fix(tmp_path):
     refused("--fps must be positive, got -1", fps=-1)
     refused("unknown video codec 'mjpeg'", codec="mjpeg")
     refused(r"--split 'hourly': choose bag or gap", split="hourly")
-    refused(r"--size \(5,\): expected N or WxH", size=(5,))
+    refused(r"--size: expected N or WxH pixels, e.g. 84 or 160x128, got \(5,\)", size=(5,))
     with pytest.raises(MmdsError, match=r"--size '8x': expected N or WxH in pixels"):
         _image_size("8x")
     assert _image_size("84") == (84, 84) and _image_size("128x96") == (96, 128)
@@ -392,7 +389,7 @@ def test_option_map_and_bag_mismatch_errors_name_the_fix(tmp_path):
 
 # ---- mmds' own MCAP files ----------------------------------------------------------------------
 def test_own_mcap_imports_back_to_the_lerobot_dataset_beside_it(tmp_path):
-    from mmds.datasets.collect import CollectConfig, collect
+    from mmds.record import CollectConfig, collect
 
     src = tmp_path / "col"
     collect(CollectConfig(env="dmc:cartpole-swingup", modalities=("rgb", "depth", "segmentation", "events", "state"),

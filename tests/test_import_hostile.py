@@ -18,7 +18,8 @@ import pytest
 from mmds.datasets.sidecar import read_events, sidecar_path, write_events
 from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.rosimport.buffers import Column
-from mmds.rosimport.importer import ImportConfig, import_bags
+from mmds.rosimport.config import ImportConfig
+from mmds.rosimport.importer import import_bags
 from mmds.rosimport.msgtypes import base_typestore
 from mmds.sensors.events import EVENT_DTYPE
 

@@ -18,7 +18,6 @@ from mmds.rosimport.msgtypes import base_typestore
 from mmds_testutil import bag_messages, evt3_reference, find_testdata
 
 DATA = find_testdata()
-pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason="shared/testdata not found (set MMDS_TESTDATA)")
 
 
 def test_evt3_packets_match_an_independent_decoder():

@@ -154,6 +154,12 @@ def _size(v):
     return hw[0] if hw[0] == hw[1] else hw
 
 
+def _size_hw(v):
+    """As :func:`_size`, always as (height, width)."""
+    v = _size(v)
+    return (v, v) if isinstance(v, int) else v
+
+
 def _show_size(v) -> str:
     return str(v) if isinstance(v, int) else f"{v[1]}x{v[0]}"
 
@@ -221,6 +227,7 @@ STR = Kind("str", "text", "TEXT", _str)
 BOOL = Kind("bool", "true or false", "", _bool)
 FRAMES = Kind("frames", "a frame count such as 100k, 500000 or 1M", "FRAMES", _frames)
 SIZE = Kind("size", "N or WxH pixels, e.g. 84 or 160x128", "N|WxH", _size, _show_size)
+SIZE_HW = Kind("size", "N or WxH pixels, e.g. 84 or 160x128", "N|WxH", _size_hw, _show_size)
 CSV = Kind("csv", "a comma-separated list (or a list)", "A,B", _csv, lambda v: ",".join(v))
 KV = Kind("kv", "key=value options (or a mapping)", "KEY=VALUE", _kv, _show_kv, repeat=True)
 PLAIN = Kind("plain", "a JSON-like value", "JSON", _plain)
@@ -419,7 +426,9 @@ def _parameter(s: Spec) -> inspect.Parameter:
 
     o = s.opt
     shown = "" if s.required or s.default in (None, (), {}, "") else s.kind.show(s.default)
-    if s.kind is BOOL:
+    if o.argument and s.kind is CSV:  # positional values, one or more
+        ann, default = list[str], ... if s.required else None
+    elif s.kind is BOOL:
         ann, default = bool, bool(s.default) if not s.required else False
     elif s.kind.repeat:
         ann, default = list[str], []

@@ -14,6 +14,7 @@ from __future__ import annotations
 import io
 
 import numpy as np
+from PIL import Image
 
 from mmds.errors import MmdsError, MmdsRuntimeError
 
@@ -60,6 +61,13 @@ def image(topic: str, msg) -> tuple[str, np.ndarray]:
     return "depth", _depth_metres(arr[..., 0], enc)
 
 
+def image_message(topic: str, msgtype: str, msg) -> tuple[str, np.ndarray]:
+    """:func:`compressed_image` or :func:`image` by ``msgtype``: (kind, array) of any image message."""
+    if msgtype.endswith("CompressedImage"):
+        return compressed_image(topic, msg)
+    return image(topic, msg)
+
+
 def _depth_metres(d: np.ndarray, enc: str) -> np.ndarray:
     if enc == "16uc1":
         return d.astype(np.float32) / 1000.0  # millimetres; 0 stays 0 (invalid)
@@ -77,8 +85,6 @@ def compressed_image(topic: str, msg) -> tuple[str, np.ndarray]:
         if not any(k in fmt for k in ("jpeg", "jpg", "png")):
             raise MmdsError(f"topic {topic}: compressed format {msg.format!r} is not supported (jpeg, png, "
                             "compressedDepth); use --skip-unknown to leave it out")
-        from PIL import Image
-
         img = Image.open(io.BytesIO(data))
         img.load()
         return "rgb", np.asarray(img.convert("RGB"))
@@ -91,8 +97,6 @@ def compressed_image(topic: str, msg) -> tuple[str, np.ndarray]:
 
 def _compressed_depth(fmt: str, data: bytes) -> np.ndarray:
     """image_transport's compressedDepth: int32 format, float32 depthQuantA, depthQuantB, then PNG."""
-    from PIL import Image
-
     quant_a, quant_b = np.frombuffer(data[4:12], "<f4")
     raw = np.asarray(Image.open(io.BytesIO(data[12:])), dtype=np.float64)
     if "32fc1" in fmt:  # inverse-depth quantisation: d = A / (v - B), 0 invalid
@@ -159,8 +163,6 @@ def resize(kind: str, arr: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     if arr.shape[:2] == (h, w):
         return arr
     if kind == "rgb":
-        from PIL import Image
-
         return np.asarray(Image.fromarray(arr).resize((w, h), Image.Resampling.BILINEAR))
     rows = ((np.arange(h) + 0.5) * arr.shape[0] / h).astype(np.int64)
     cols = ((np.arange(w) + 0.5) * arr.shape[1] / w).astype(np.int64)

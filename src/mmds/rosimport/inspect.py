@@ -11,8 +11,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import yaml
+from rosbags.highlevel import AnyReader
+
 from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.rosimport.mapping import KIND, auto_map
+from mmds.rosimport.msgtypes import base_typestore
 
 
 @dataclass
@@ -30,11 +34,8 @@ class TopicInfo:
         return (self.count - 1) / span if self.count > 1 and span > 0 else 0.0
 
 
-def open_reader(paths: list[str | Path]):
-    from rosbags.highlevel import AnyReader
-
-    from mmds.rosimport.msgtypes import base_typestore
-
+def open_reader(paths: list[str | Path]) -> AnyReader:
+    """The bags ``paths`` opened as one rosbags reader (the caller closes it); one-line errors."""
     ps = [Path(p) for p in paths]
     for p in ps:
         if not p.exists():
@@ -46,6 +47,13 @@ def open_reader(paths: list[str | Path]):
         raise MmdsRuntimeError(f"{', '.join(map(str, ps))}: not a readable bag ({type(exc).__name__}: "
                         f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     return reader
+
+
+def bag_error(paths: list[Path], exc: Exception) -> MmdsRuntimeError:
+    """The one-line error for rosbags failing mid-read (``exc``: its exception)."""
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return MmdsRuntimeError(f"{', '.join(map(str, paths))}: the bag is truncated or corrupt ({type(exc).__name__}: "
+                            f"{text[:160]}); re-record or repair it (e.g. `ros2 bag reindex`)")
 
 
 def inspect_bags(paths: list[str | Path]) -> list[TopicInfo]:
@@ -76,8 +84,6 @@ def starter_map(topics: list[TopicInfo]) -> dict:
 
 
 def write_map(topics: list[TopicInfo], path: str | Path) -> Path:
-    import yaml
-
     path = Path(path)
     path.write_text("# mmds import map: topic -> stream (edit, then: mmds import BAG --map THIS)\n"
                     + yaml.safe_dump(starter_map(topics), sort_keys=False))

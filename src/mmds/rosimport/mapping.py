@@ -27,6 +27,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import yaml
+
 from mmds.errors import MmdsError
 
 FORMAT = "mmds-import-map/1"
@@ -85,6 +87,12 @@ def stream_name(topic: str) -> str:
     parts = [p for p in topic.strip("/").split("/") if p.lower() not in _DROP]
     name = parts[-1] if parts else topic.strip("/").split("/")[0]
     return re.sub(r"[^A-Za-z0-9_]", "_", name)[:64] or "camera"  # a bag's topic becomes a folder name
+
+
+def camera_name(tm: TopicMap) -> str:
+    """The camera of an image / events / camera_info stream (``images.front_depth`` -> ``front``)."""
+    name = tm.stream.split(".", 1)[1] if "." in tm.stream else stream_name(tm.topic)
+    return name[: -len("_depth")] if name.endswith("_depth") else name
 
 
 def default_stream(topic: str, msgtype: str) -> str | None:
@@ -158,8 +166,6 @@ def check_stream(topic: str, msgtype: str, stream: str) -> None:
 def load_map(path: str | Path, topics: dict[str, str], skip_unknown: bool = False) -> ImportMap:
     """Read and check a map file against the bag's topics (topic -> msgtype); with ``skip_unknown``
     topics of types mmds does not import are left out (listed in ``skipped``) instead of refused."""
-    import yaml
-
     p = Path(path)
     if not p.is_file():
         raise MmdsError(f"--map {p}: no such file (write a starter map with `mmds import --inspect BAG --map {p}`)")
