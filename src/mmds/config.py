@@ -188,11 +188,9 @@ def _plain(v, depth: int = 0):
         if isinstance(v, str) and len(v) > MAX_TEXT:
             raise Bad
         return v
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise Bad
+    if isinstance(v, float):  # inf is data here (a sensor without saturation writes full_well: Infinity)
         return v
-    if depth >= 4:
+    if depth >= 10:
         raise Bad
     if isinstance(v, list | tuple) and len(v) <= MAX_ITEMS:
         return [_plain(x, depth + 1) for x in v]
@@ -221,6 +219,28 @@ def _show_kv(v) -> str:
     return ", ".join(f"{k}={x}" for k, x in v.items()) if v else ""
 
 
+def _json_int(v):
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise Bad
+    return v
+
+
+def _json_bool(v):
+    if not isinstance(v, bool):
+        raise Bad
+    return v
+
+
+def _json_strs(v):
+    if not isinstance(v, list | tuple) or len(v) > MAX_ITEMS:
+        raise Bad
+    return tuple(_str(x) for x in v)
+
+
+#: strict kinds for files mmds wrote itself (JSON read back): the value's own JSON type only
+JSON_INT = Kind("int", "a whole number", "INT", _json_int)
+JSON_BOOL = Kind("bool", "true or false", "", _json_bool)
+JSON_STRS = Kind("strs", "a list of strings", "", _json_strs)
 INT = Kind("int", "a whole number", "INT", _int)
 FLOAT = Kind("float", "a number", "NUMBER", _float)
 STR = Kind("str", "text", "TEXT", _str)
@@ -244,6 +264,7 @@ class Opt:
     argument: bool = False  # a positional argument (required when the field has no default)
     bounds: tuple[float | None, float | None] | None = None  # numbers: (low, high), inclusive
     max_items: int | None = None  # lists of nested models
+    key: str | None = None  # the name in files where it is no Python name (``import``)
 
 
 def opt(default: Any = dataclasses.MISSING, help: str = "", **kw) -> Any:  # noqa: A002 - Typer's word
@@ -356,13 +377,16 @@ def parse_values(cls: type, data: Any, where: str = "", owned: tuple[str, ...] =
     at = f"{where}: " if where else ""
     if not isinstance(data, Mapping):
         raise MmdsError(f"{at}expected a mapping of option names to values, got {_show(data)}")
-    by_name = {s.name: s for s in specs(cls) if s.name not in owned}
+    mine = [s for s in specs(cls) if s.name not in owned]
+    by_name = {s.flag.removeprefix("--").replace("-", "_"): s for s in mine if not s.opt.argument}
+    by_name |= {(s.opt.key or s.name): s for s in mine}  # the field's name, or its command-line name
     out = {}
     for key, value in data.items():
         name = str(key).replace("-", "_") if isinstance(key, str) else None
         s = by_name.get(name)
+        name = s.name if s is not None else name
         if s is None:
-            known = ", ".join(sorted(by_name))
+            known = ", ".join(sorted(s.opt.key or s.name for s in mine))
             raise MmdsError(f"{at}unknown option {_show(key)} for {_label(cls)}: choose from {known}")
         if name in out:
             raise MmdsError(f"{at}option {name} is given twice")
@@ -408,7 +432,8 @@ def to_dict(cfg: Any) -> dict:
 
     def plain(v):
         if dataclasses.is_dataclass(v):
-            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+            return {(f.metadata.get("mmds") or Opt("")).key or f.name: plain(getattr(v, f.name))
+                    for f in dataclasses.fields(v)}
         if isinstance(v, list | tuple):
             return [plain(x) for x in v]
         if isinstance(v, dict):

@@ -36,6 +36,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from mmds.datasets import fast_merge
+from mmds.datasets.meta import DATASET_FORMAT, parse_meta
 from mmds.datasets.sidecar import sidecar_path
 from mmds.errors import MmdsRuntimeError
 from mmds.fsio import dir_size, fsync_tree, publish_folder, write_json_atomic
@@ -67,9 +68,6 @@ def mmds_json_path(root: Path) -> Path:
 
 def mcap_path(root: Path, index: int) -> Path:
     return Path(root) / "mcap" / f"{episode_name(index)}.mcap"
-
-
-DATASET_FORMAT = "mmds-dataset/1"
 
 
 def dataset_meta(spec: dict, formats: list[str], config: dict, features: list[str], policy: dict | None,
@@ -127,8 +125,18 @@ def staged_record(root: Path, index: int) -> dict | None:
 
 
 def read_mmds_json(root: Path) -> dict | None:
+    """``meta/mmds.json`` (None when absent), checked against :class:`~mmds.datasets.meta.DatasetMeta`
+    first: a damaged or mistyped file is one :class:`MmdsRuntimeError` line."""
     p = mmds_json_path(root)
-    return json.loads(p.read_text()) if p.is_file() else None
+    if not p.is_file():
+        return None
+    try:
+        data = json.loads(p.read_bytes())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise MmdsRuntimeError(f"{p}: not readable JSON ({type(exc).__name__}): the dataset's metadata is damaged "
+                               "(restore it, or pull the dataset again)") from None
+    parse_meta(data, str(p))
+    return data
 
 
 def committed_episodes(root: Path) -> list[dict]:

@@ -21,7 +21,9 @@ import numpy as np
 
 from mmds import fsio
 from mmds.datasets import layout, lerobot_io
+from mmds.datasets.meta import DATASET_FORMAT
 from mmds.datasets.sidecar import read_events, sidecar_path
+from mmds.errors import MmdsRuntimeError
 
 
 @dataclass
@@ -58,7 +60,11 @@ def validate(root: str | Path) -> Report:
         return rep
     if (layout.state_dir(root) / "swap.json").is_file():
         rep.bad(None, "an interrupted commit is pending: run `mmds validate --repair` or `mmds collect --resume`")
-    meta = layout.read_mmds_json(root)
+    try:
+        meta = layout.read_mmds_json(root)
+    except MmdsRuntimeError as exc:  # damaged or mistyped: reported, like every other problem
+        rep.bad(None, str(exc))
+        return rep
     staged = layout.finished_staged(root)
     partial = list(layout.staging_dir(root).glob("*.partial")) if layout.staging_dir(root).is_dir() else []
     if staged:
@@ -247,7 +253,7 @@ def _commit_meta(root: Path) -> dict | None:
             meta = json.loads(saved.read_text()).get("dataset") if saved.is_file() else None
         except (OSError, ValueError, AttributeError):
             meta = None
-    if not isinstance(meta, dict) or meta.get("format") != layout.DATASET_FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") != DATASET_FORMAT:
         return None
     return {k: v for k, v in meta.items() if k != "episodes"}
 
