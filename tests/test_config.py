@@ -11,10 +11,11 @@ from dataclasses import dataclass
 
 import pytest
 
-from mmds.config import CSV, FRAMES, KV, SIZE, from_dict, opt, parse_values, to_dict
+from mmds.config import from_dict, opt, parse_values, to_dict
 from mmds.datasets import layout
 from mmds.datasets.meta import DatasetMeta, parse_meta
 from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.kinds import CSV, FRAMES, KV, SIZE
 from mmds.record.config import CollectConfig
 from mmds.rosimport.config import ImportConfig
 

@@ -2,7 +2,7 @@
 
 Layers, bottom to top (a module may import its own layer's modules and lower layers only)::
 
-    0  errors fsio values config userfiles versions spec device perf checkpoint cluster
+    0  errors fsio values kinds config userfiles versions spec device perf checkpoint cluster
     1  sensors  encoders  viz
     2  envs  policies  datasets
     3  record  rosimport  pretrain
@@ -19,7 +19,7 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "mmds"
 LAYERS = {
-    0: ("errors", "fsio", "values", "config", "userfiles", "versions", "spec", "device", "perf", "checkpoint",
+    0: ("errors", "fsio", "values", "kinds", "config", "userfiles", "versions", "spec", "device", "perf", "checkpoint",
         "cluster"),
     1: ("sensors", "encoders", "viz"),
     2: ("envs", "policies", "datasets"),

@@ -1,6 +1,6 @@
 """The ``mmds`` Typer app, its entry point and ``--version``. Commands register on :data:`app`
 from their own modules (data.py, bags.py, share.py, train.py, scale.py, demo.py): each parses
-options (most through its config, :func:`mmds.config.command`), calls one library function and
+options (most through its config, :func:`mmds.cli.options.command`), calls one library function and
 prints the result.
 
 User mistakes (:class:`mmds.MmdsError`) print one ``error:`` line and exit with status 2.

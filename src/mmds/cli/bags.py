@@ -9,8 +9,8 @@ from rich.table import Table
 
 from mmds.cli.app import app
 from mmds.cli.common import ConfigFileOpt, JsonOpt, console, emit, out
+from mmds.cli.options import command
 from mmds.cli.progress import LazyBar
-from mmds.config import command
 from mmds.errors import MmdsError
 from mmds.rosimport.config import ImportConfig
 

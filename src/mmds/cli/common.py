@@ -67,7 +67,7 @@ def _load_config(ctx: typer.Context, param, value: str) -> str:
 ConfigOpt = Annotated[str, typer.Option("--config", is_eager=True, callback=_load_config,
                                         help="YAML or TOML file with any of these options (names as here); options "
                                         "given on the command line win.")]
-#: ``--config FILE`` of a command built with :func:`mmds.config.command`: the file is read into the
+#: ``--config FILE`` of a command built with :func:`mmds.cli.options.command`: the file is read into the
 #: command's config (options given on the command line win), with the config's own checks
 ConfigFileOpt = Annotated[str, typer.Option("--config", help="YAML or TOML file with any of these options (names "
                                             "as here, - or _); options given on the command line win.")]

@@ -10,8 +10,8 @@ from rich.table import Table
 
 from mmds.cli.app import app
 from mmds.cli.common import ConfigFileOpt, ConfigOpt, JsonOpt, console, emit, out
+from mmds.cli.options import command
 from mmds.cli.progress import LazyBar
-from mmds.config import command
 from mmds.record.config import CollectConfig
 
 

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from mmds.config import JSON_BOOL, JSON_INT, JSON_STRS, PLAIN, from_dict, opt
+from mmds.config import from_dict, opt
 from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.kinds import JSON_BOOL, JSON_INT, JSON_STRS, PLAIN
 
 DATASET_FORMAT = "mmds-dataset/1"
 MAX_EPISODES = 10_000_000

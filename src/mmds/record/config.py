@@ -5,8 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from mmds.cluster import check_address, check_backend, require_ray
-from mmds.config import CSV, KV, SIZE, check_fields, opt, to_dict
+from mmds.config import check_fields, opt, to_dict
 from mmds.errors import MmdsError
+from mmds.kinds import CSV, KV, SIZE
 
 FORMATS = ("lerobot", "mcap")
 #: LeRobot writers: ``fast`` (:mod:`mmds.datasets.episode_writer`, same files) or lerobot's own

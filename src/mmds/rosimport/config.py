@@ -5,9 +5,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from mmds.config import CSV, SIZE_HW, check_fields, opt, to_dict
+from mmds.config import check_fields, opt, to_dict
 from mmds.datasets import lerobot_io
 from mmds.errors import MmdsError
+from mmds.kinds import CSV, SIZE_HW
 
 TIME_BASES = ("auto", "header", "receive")
 MAX_FPS = 1000.0  # Hz: the default cap on the frame rate (ImportConfig.max_fps)
