@@ -337,6 +337,7 @@ def test_one_lock_however_the_folder_is_named(tmp_path):
 def test_config_values_are_checked_against_the_file_and_markup_stays_text(tmp_path):
     (tmp_path / "c.yaml").write_text("size: true\n")
     r = mmds("collect", "--config", tmp_path / "c.yaml", "--out", tmp_path / "x")
-    assert r.returncode == 2 and "c.yaml: size: expected a value" in r.stderr and "Usage" not in r.stderr
+    assert r.returncode == 2 and "c.yaml: size: expected N or WxH pixels, e.g. 84 or 160x128, got True" in r.stderr
+    assert "Usage" not in r.stderr
     r = mmds("validate", tmp_path / "x[/]y")
     assert r.returncode == 1 and "x[/]y is not a folder" in r.stdout + r.stderr and "Traceback" not in r.stderr

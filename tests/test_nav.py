@@ -88,7 +88,7 @@ def test_reward_terms_are_depth_matters_equations():
     gx, gy = t.goal
     env.physics.set_robot_pose(gx - 0.55, gy, 0.0)
     env.physics.forward()
-    t._prev_d = t.distance(env.physics)
+    t.tally.prev_d = t.distance(env.physics)
     _, r, term, _, info = env.step(np.array([1.0, 0.0]))
     assert info["success"] and term and info["reward_terms"]["r_g"] == 100.0
 
@@ -99,7 +99,7 @@ def test_a_goal_or_collision_on_the_last_step_is_terminal_not_a_time_out():
     gx, gy = env.nav.goal
     env.physics.set_robot_pose(gx - 0.55, gy, 0.0)
     env.physics.forward()
-    env.nav._prev_d = env.nav.distance(env.physics)
+    env.nav.tally.prev_d = env.nav.distance(env.physics)
     _, _, term, trunc, info = env.step(np.array([1.0, 0.0]))
     assert info["success"] and term and not trunc and info["discount"] == 0.0
     env.reset(seed=3)

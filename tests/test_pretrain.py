@@ -10,11 +10,11 @@ import torch
 
 from mmds import encoders
 from mmds.datasets.cache import build_cache, fingerprint, load_cache
-from mmds.datasets.collect import CollectConfig, collect
 from mmds.datasets.lerobot_io import open_dataset
 from mmds.datasets.loader import BatchLoader, LoaderConfig
 from mmds.errors import MmdsError
 from mmds.pretrain import PretrainConfig, pretrain
+from mmds.record import CollectConfig, collect
 
 RGB, DEPTH = "observation.images.fixed", "observation.images.fixed_depth"
 

@@ -7,12 +7,14 @@ Anything else (a pickled callable, a class instance) is refused with one line, b
 
 from __future__ import annotations
 
+import io
 import pickle
 from pathlib import Path
 
 import torch
 
 from mmds.errors import MmdsRuntimeError
+from mmds.fsio import write_bytes_atomic
 
 
 def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dict:
@@ -33,10 +35,6 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dic
 def save_checkpoint(state: dict, path: str | Path) -> None:
     """Write ``state`` to ``path`` whole or not at all: serialised in memory first (so a full disk
     surfaces as the OS's ENOSPC, not as torch's zip-writer error), fsynced, then renamed."""
-    import io
-
-    from mmds.fsio import write_bytes_atomic
-
     buf = io.BytesIO()
     torch.save(state, buf)
     write_bytes_atomic(Path(path), buf.getbuffer())

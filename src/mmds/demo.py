@@ -25,7 +25,12 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
+from mmds.datasets.view import view
+from mmds.envs import make_env
 from mmds.errors import MmdsError
+from mmds.fsio import write_json_atomic
+from mmds.record import collect
+from mmds.versions import versions
 
 
 @dataclass
@@ -51,12 +56,6 @@ def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_
     is the demo folder; the dataset goes to ``out/dataset``), view episode 0, then (``budget.train``)
     pretrain, evaluate and report; returns the summary. ``bars(label, total, unit)`` gives a
     context manager yielding a progress callback for each training stage."""
-    from mmds.datasets.view import view
-    from mmds.envs import make_env
-    from mmds.fsio import write_json_atomic
-    from mmds.record import collect
-    from mmds.versions import versions
-
     out = Path(cfg.out)
     ccfg = dataclasses.replace(cfg, out=str(out / "dataset"), format=("lerobot", "mcap"), resume=False).check()
     make_env(cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.size, condition=cfg.condition,
@@ -82,7 +81,6 @@ def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_
 
 def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars) -> dict:
     """pretrain a2c -> eval (a2c frozen, scratch) -> report."""
-    from mmds.envs import make_env
     from mmds.finetune import EvalConfig, evaluate
     from mmds.finetune.report import report
     from mmds.pretrain import PretrainConfig, pretrain

@@ -7,17 +7,18 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from mmds.cli.app import app, spread_text
-from mmds.cli.common import ConfigOpt, JsonOpt, console, csv, emit, image_size, options, out, warn
-from mmds.cli.common import frames as parse_frames
+from mmds.cli.app import app
+from mmds.cli.common import ConfigOpt, JsonOpt, console, emit, out, spread_text, warn
 from mmds.cli.progress import LazyBar
 from mmds.errors import MmdsError
+from mmds.values import csv, image_size, options
+from mmds.values import frames as parse_frames
 
 
 @app.command()
 def pretrain(
-    method: Annotated[str, typer.Argument(help="Method: a2c, dmr, ddm; baselines curl, ae, deepmdp, random "
-                                          "(untrained).")],
+    method: Annotated[str, typer.Argument(help=__import__("mmds.pretrain.registry", fromlist=["help_text"])
+                                          .help_text())],  # every registered method (read without torch)
     data: Annotated[str, typer.Option(help="A LeRobot v3 dataset folder (from `mmds collect`).")] = "",
     encoder: Annotated[str, typer.Option(help="Encoder architecture: auto (the method's paper encoder: a2c sagan, "
                                          "ddm its dissected ddm trunks, others conv4), sagan (A2C Table 2, "
@@ -147,8 +148,9 @@ def eval_(
     = "10k",
     out_dir: Annotated[str, typer.Option("--out", help="Run folder (new, or with --resume).")] = "runs/eval",
     resume: Annotated[bool, typer.Option("--resume", help="Continue every seed from its last checkpoint.")] = False,
-    aux: Annotated[str, typer.Option("--aux", help="Train a method's losses jointly with SAC: ddm, dmr, deepmdp, "
-                                     "curl, ae, a2c. With --encoder scratch the method's own encoder starts fresh "
+    aux: Annotated[str, typer.Option("--aux", help="Train a method's losses jointly with SAC: " + ", ".join(
+                                     __import__("mmds.pretrain.registry", fromlist=["aux_names"]).aux_names())
+                                     + ". With --encoder scratch the method's own encoder starts fresh "
                                      "(the DDM / DMR papers' protocol); with an exported encoder (--mode "
                                      "finetune) its pretraining run continues online.")] = "",
     aux_weight: Annotated[float, typer.Option("--aux-weight", help="Scales the --aux method's learning rate (it "
@@ -207,15 +209,15 @@ def report(
 
 def print_report(r: dict) -> None:
     """The report's table and where its files are."""
-    from mmds.finetune.report import NAV_COLUMNS
+    from mmds.finetune.report import report_columns
 
-    nav = [k for k in NAV_COLUMNS if any(f"{k}_mean" in row for row in r["rows"])]
+    cols = report_columns(r["rows"])  # the env families' metrics (nav: success, SPL, collisions)
     table = Table(title="final return (last evaluation)")
-    for col in ("run", "condition", "seeds", "mean ± std", "IQM [95% CI]", *(NAV_COLUMNS[k] for k in nav)):
+    for col in ("run", "condition", "seeds", "mean ± std", "IQM [95% CI]", *cols.values()):
         table.add_column(col, justify="left" if col in ("run", "condition") else "right")
     for row in r["rows"]:
         extra = [f"{row[f'{k}_mean']:.2f} ± {row[f'{k}_std']:.2f}" if row.get(f"{k}_mean") is not None else "–"
-                 for k in nav]
+                 for k in cols]
         table.add_row(row["run"], row["condition"], str(row["seeds"]), f"{row['mean']:.1f} ± {row['std']:.1f}",
                       f"{row['iqm']:.1f} [{row['iqm_ci_low']:.1f}, {row['iqm_ci_high']:.1f}]", *extra)
     out.print(table)

@@ -28,7 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mmds.datasets.sidecar import read_events, sidecar_path
+from mmds.datasets.writelock import shared_build
 from mmds.errors import MmdsError
+from mmds.sensors.events import EVENT_DTYPE
 
 CACHE_FORMAT = "mmds-cache/1"
 
@@ -61,8 +64,6 @@ def load_cache(root: str | Path, build: bool = True, progress=None) -> DecodedCa
     if not (path / "cache.json").is_file():
         if not build:
             raise MmdsError(f"no decoded cache for {root}: run `mmds cache {root}` first")
-        from mmds.datasets.writelock import shared_build
-
         with shared_build(cache_dir(root) / "build.lock"):  # a second builder waits, then finds the cache
             if not (path / "cache.json").is_file():
                 build_cache(root, progress=progress)
@@ -215,9 +216,6 @@ def _decode_video_feature(root: Path, info: dict, key: str, ft: dict, episodes: 
 
 def _cache_events(root: Path, episodes: list[dict], n: int, out: Path) -> dict:
     """Raw events of every camera in the sidecar -> one frame-sorted array + per-frame offsets."""
-    from mmds.datasets.sidecar import read_events, sidecar_path
-    from mmds.sensors.events import EVENT_DTYPE
-
     mm_path = root / "meta" / "mmds.json"
     if not mm_path.is_file():
         return {}

@@ -26,6 +26,8 @@ import uuid
 from pathlib import Path
 
 from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.fsio import write_bytes_atomic
+from mmds.versions import versions
 
 MANIFEST = "mmds-manifest.json"
 FORMAT = "mmds-publish/1"
@@ -118,8 +120,6 @@ def _cached_sha(entry: object, key: list[int]) -> str | None:
 def build_manifest(root: str | Path) -> dict:
     """Sizes and sha256 of every published file; hashes cached in ``DIR/.mmds/hashes.json`` by
     (size, mtime) so that publishing again re-reads only changed files."""
-    from mmds.versions import versions
-
     root = Path(root)
     cache_p = root / LOCAL_STATE / "hashes.json"
     try:
@@ -136,8 +136,6 @@ def build_manifest(root: str | Path) -> dict:
         new_cache[rel] = [*key, sha]
         files[rel] = {"size": st.st_size, "sha256": sha}
     if cache_p.parent.is_dir():
-        from mmds.fsio import write_bytes_atomic
-
         write_bytes_atomic(cache_p, json.dumps(new_cache).encode())
     return {"format": FORMAT, "files": files, "fingerprint": fingerprint(files),
             "bytes": sum(v["size"] for v in files.values()),

@@ -37,8 +37,11 @@ import uuid
 from pathlib import Path
 
 from mmds.datasets import manifest as mf
+from mmds.datasets.hub import publish_hub, pull_hub
 from mmds.datasets.manifest import FORMAT, LOCAL_STATE, MANIFEST, build_manifest, local_files, sha256_file
 from mmds.datasets.store_errors import first_line, local_error, safe_url, scrub, secrets_of
+from mmds.datasets.validate import validate
+from mmds.datasets.writelock import dataset_writer
 from mmds.errors import MmdsError, MmdsRuntimeError, disk_full
 
 __all__ = ["FORMAT", "LOCAL_STATE", "MANIFEST", "build_manifest", "local_files", "publish", "pull", "read_manifest"]
@@ -133,16 +136,12 @@ def publish(src: str | Path, url: str, check: bool = True, storage_options: dict
     if not (src / "meta" / "info.json").is_file():
         raise MmdsError(f"{src} is not a dataset folder (no meta/info.json): publish the --out of `mmds collect`")
     if check:
-        from mmds.datasets.validate import validate
-
         rep = validate(src)
         if not rep.ok:
             raise MmdsRuntimeError(f"{src} does not validate ({rep.errors[0]}): run `mmds validate {src}` "
                             "(and --repair) before publishing")
     man = build_manifest(src)
     if url.startswith("hf://"):
-        from mmds.datasets.hub import publish_hub
-
         return publish_hub(src, url, man)
     fs, root = open_store(url, storage_options)
     t0 = time.perf_counter()
@@ -216,8 +215,6 @@ def pull(url: str, dst: str | Path, storage_options: dict | None = None, progres
     dst = Path(dst)
     if dst.is_symlink() or (dst.exists() and (not dst.is_dir() or any(dst.iterdir()))):
         raise MmdsError(f"{dst} is not empty: pull into a new folder")
-    from mmds.datasets.writelock import dataset_writer
-
     with dataset_writer(dst, "mmds pull"):  # two pulls into one folder would share DIR.partial
         return _pull_locked(url, dst, storage_options, progress)
 
@@ -227,8 +224,6 @@ def _pull_locked(url: str, dst: Path, storage_options: dict | None, progress) ->
     t0 = time.perf_counter()
     try:
         if url.startswith("hf://"):
-            from mmds.datasets.hub import pull_hub
-
             man = pull_hub(url, part, dst)
         else:
             man = read_manifest(url, storage_options)  # all of it checked before anything is downloaded

@@ -14,6 +14,7 @@ longest valid prefix of episodes (merging finished staged episodes first).
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from mmds import fsio
 from mmds.datasets import layout, lerobot_io
 from mmds.datasets.meta import DATASET_FORMAT
 from mmds.datasets.sidecar import read_events, sidecar_path
+from mmds.datasets.writelock import dataset_writer
 from mmds.errors import MmdsRuntimeError
 
 
@@ -217,8 +219,6 @@ def _check_orphans(root: Path, episodes: list[dict], rep: Report) -> None:
 
 def repair(root: str | Path) -> dict:
     """Finish or discard interrupted work and truncate to the longest valid prefix of episodes."""
-    from mmds.datasets.writelock import dataset_writer
-
     with dataset_writer(root, "mmds validate --repair"):
         return _repair(Path(root))
 
@@ -279,8 +279,6 @@ def _truncate(root: Path, keep: int) -> None:
         layout.roll_forward(root)
         if keep == 0:
             for name in layout.LEROBOT_DIRS:
-                import shutil
-
                 shutil.rmtree(root / name, ignore_errors=True)
     else:
         meta["episodes"] = meta["episodes"][:keep]

@@ -22,9 +22,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mmds import encoders
 from mmds.encoders import module_key
 from mmds.encoders.conv4 import drq_centre, drq_init
 from mmds.encoders.inputs import InputNorm, channel_stats, folded_conv
+from mmds.errors import MmdsError, choose
 
 TRUNKS = ("ddm", "conv4", "sagan")
 
@@ -43,8 +45,6 @@ class DDMTrunk(nn.Module):
             nn.Conv2d(filters, filters, 3, stride=2), nn.ReLU(),
         )
         if min(image_size) < 33:  # kernel 5 / stride 2, then three kernel 3 / stride 2
-            from mmds.errors import MmdsError
-
             raise MmdsError(f"DDM's trunk needs images of at least 33x33 pixels (got {image_size[0]}x{image_size[1]})"
                             ": collect with a larger --size, or use --encoder conv4")
         with torch.no_grad():
@@ -60,8 +60,6 @@ def _trunk(kind: str, key: str, channels: int, image_size, input_norm) -> tuple[
     if kind == "ddm":
         t = DDMTrunk(channels, image_size, norm=InputNorm(*channel_stats({key: channels}, input_norm, drq_centre)))
         return t, t.out_dim
-    from mmds import encoders
-
     if kind == "conv4":
         enc = encoders.build("conv4", {key: channels}, image_size, input_norm=input_norm)
         t = enc.trunks[module_key(key)]
@@ -95,8 +93,6 @@ class DissectedEncoder(nn.Module):
     def __init__(self, streams: dict[str, int], image_size: tuple[int, int], trunk: str = "ddm",
                  feature_dim: int = 50, input_norm: dict | None = None):
         super().__init__()
-        from mmds.errors import MmdsError, choose
-
         if len(streams) < 2:
             raise MmdsError(f"DDM needs at least 2 modalities (image streams); got {list(streams)}")
         if trunk not in TRUNKS:

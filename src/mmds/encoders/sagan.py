@@ -21,6 +21,7 @@ from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm as _sn
 
 from mmds.encoders.inputs import InputNorm, channel_stats
+from mmds.errors import MmdsError
 
 
 def sn_conv(i: int, o: int, k: int, s: int = 1, p: int = 0, sn: bool = True) -> nn.Module:
@@ -76,8 +77,6 @@ class SaganEncoder(nn.Module):
         self.pool = nn.AdaptiveAvgPool2d(1)
         self.feature_dim = feature_dim
         if min(h, w) < 64:  # four stride-2 convs, then a 4x4 kernel
-            from mmds.errors import MmdsError
-
             raise MmdsError(f"the sagan encoder needs images of at least 64x64 pixels (got {h}x{w}): "
                             "collect with --size 64 or more, or use --encoder conv4")
 

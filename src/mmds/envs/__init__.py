@@ -1,20 +1,27 @@
-"""Multi-modal tasks: dm_control suite tasks with RGB, depth, segmentation, events and state."""
+"""Multi-modal tasks: dm_control suite tasks and other env families with RGB, depth, segmentation, events and state.
+
+Env families (``dmc:``, ``nav:`` ...) are registered in :mod:`mmds.envs.families`; importing this
+package registers the built-in ones (``dmc`` in :mod:`mmds.envs.dmc_family`, ``nav`` in
+:mod:`mmds.envs.nav`) without loading mujoco or dm_control.
+"""
 
 from __future__ import annotations
 
+import mmds.envs.dmc_family  # noqa: F401  registers the dmc family
+import mmds.envs.nav  # noqa: F401  registers the nav family
 from mmds.envs.conditions import CONDITIONS, Condition, get_condition
+from mmds.envs.families import EnvFamily, family_of, register_family, registered_families
 from mmds.envs.registry import dmc_tasks, parse_env_id
-from mmds.errors import MmdsError
 
 
 def make_env(env_id: str = "dmc:cartpole-swingup", **kwargs):
-    """Create a multi-modal Gymnasium environment.
+    """Create a multi-modal Gymnasium environment (through the family of ``env_id``'s prefix).
 
     Args:
         env_id: ``dmc:<domain>-<task>`` for any dm_control suite task, e.g. ``dmc:cheetah-run``, or
             ``nav:pointgoal`` (RGB-D point-goal navigation, :mod:`mmds.envs.nav`; its task options,
             e.g. ``layouts="test"``, ``collision="count"``, ``actions="discrete"``, as keywords or
-            ``env_options``).
+            ``env_options``), or an id of another registered family.
         modalities: any of ``rgb``, ``depth``, ``segmentation``, ``events``, ``state``
             (``physics`` is always included), as a sequence or a comma-separated string.
         cameras: camera names or ids (default: the literature's camera for the domain).
@@ -31,29 +38,13 @@ def make_env(env_id: str = "dmc:cartpole-swingup", **kwargs):
         event_subframes: also render inside the action repeat, for finer event timing.
         occlusion: masked area ratio, overriding the condition's (DDM default 0.2).
     """
-    if isinstance(env_id, str) and env_id.startswith("nav:"):
-        from mmds.envs.nav.env import NavEnv
-
-        return NavEnv(env_id, **kwargs)
-    from mmds.envs.dmc import DMCMultiModalEnv
-
-    opts = kwargs.pop("env_options", None)
-    if opts:
-        check_env_id(env_id, opts)  # refuses task options for dm_control tasks
-    return DMCMultiModalEnv(env_id, **kwargs)
+    return family_of(env_id).make(env_id, **kwargs)
 
 
 def check_env_id(env_id: str, env_options: dict | None = None) -> None:
     """A one-line error for an unknown task id or task option, without building the environment."""
-    if isinstance(env_id, str) and env_id.startswith("nav:"):
-        from mmds.envs.nav.env import nav_options, parse_nav_id
-
-        parse_nav_id(env_id)
-        nav_options(dict(env_options or {}))
-        return
-    parse_env_id(env_id)
-    if env_options:
-        raise MmdsError(f"{env_id}: task options ({', '.join(env_options)}) apply to nav: tasks only")
+    family_of(env_id).check(env_id, dict(env_options or {}))
 
 
-__all__ = ["check_env_id", "CONDITIONS", "Condition", "dmc_tasks", "get_condition", "make_env", "parse_env_id"]
+__all__ = ["check_env_id", "CONDITIONS", "Condition", "dmc_tasks", "EnvFamily", "family_of",
+           "get_condition", "make_env", "parse_env_id", "register_family", "registered_families"]

@@ -8,40 +8,12 @@ with the centre of the top-left pixel at (0, 0). ``K`` maps camera-frame points 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+
+from mmds.spec import CameraSpec
 
 # MuJoCo cameras look along -z with y up; the optical frame looks along +z with y down.
 _MJ_TO_OPTICAL = np.diag([1.0, -1.0, -1.0])
-
-
-@dataclass(frozen=True)
-class CameraSpec:
-    """A camera as stored in dataset specs: name, MuJoCo id, image size, vertical fov (deg)."""
-
-    name: str
-    id: int
-    height: int
-    width: int
-    fovy_deg: float
-
-    @property
-    def K(self) -> np.ndarray:
-        """3x3 pinhole intrinsics (pixels): fy = (H / 2) / tan(fovy / 2), square pixels."""
-        f = 0.5 * self.height / np.tan(np.deg2rad(self.fovy_deg) / 2.0)
-        return np.array([[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-    def to_dict(self) -> dict:
-        return {
-            "name": self.name,
-            "id": self.id,
-            "height": self.height,
-            "width": self.width,
-            "fovy_deg": self.fovy_deg,
-            "K": self.K.tolist(),
-            "frame": "optical (x right, y down, z forward)",
-        }
 
 
 def camera_name(model, cam_id: int) -> str:

@@ -7,24 +7,19 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mmds.envs import check_env_id
+from mmds.envs.conditions import get_condition
+from mmds.envs.families import EnvFamily, families_with_layouts, family_of
 from mmds.errors import MmdsError, choose
 from mmds.finetune.observe import KINDS
 
 ALGOS = ("sac", "ppo")
-#: DrQ's per-task SAC settings beyond action repeat (Kostrikov et al. 2020, Table 1): cheetah learns at 2e-4
-#: nav: GoT-SAC's settings (Depth Matters Table 1: lr 1e-3, gamma 0.999, replay 20,000, tau 0.005, gradient
-#: clipping 1.0; updates every step; no random shift, its augmentation is RGB noise inside the encoder)
-SAC_TASK_DEFAULTS = {"cheetah": {"lr": 2e-4},
-                     "nav": {"lr": 1e-3, "discount": 0.999, "replay_size": 20_000, "critic_tau": 0.005,
-                             "target_update_every": 1, "actor_update_every": 1, "grad_clip": 1.0, "batch_size": 128,
-                             "hidden": 256, "shift_pad": 0, "seed_steps": 1000}}
+#: DrQ's per-domain SAC settings of dm_control tasks beyond action repeat (Kostrikov et al. 2020, Table 1):
+#: cheetah learns at 2e-4. Settings of a whole env family (nav: GoT-SAC's) are the family's
+#: (mmds.envs.families: FamilyDefaults.sac)
+SAC_TASK_DEFAULTS = {"cheetah": {"lr": 2e-4}}
 MODES = ("frozen", "finetune")
 EVAL_SEED_OFFSET = 100_000
-#: per task family, what 0 means for size / eval_every / eval_episodes. nav: Depth Matters §3.6 evaluates
-#: 50 greedy rollouts every 50 episodes; mmds schedules in frames so seeds stay comparable, 15k frames =
-#: 50 episodes of the 300-step limit
-TASK_DEFAULTS = {"dmc": {"size": 84, "eval_every": 10_000, "eval_episodes": 10},
-                 "nav": {"size": (128, 160), "eval_every": 15_000, "eval_episodes": 50}}
 
 @dataclass
 class EvalConfig:
@@ -62,20 +57,21 @@ class EvalConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
     @property
-    def family(self) -> str:
-        return "nav" if str(self.env).startswith("nav:") else "dmc"
+    def family(self) -> EnvFamily:
+        """The env family of ``env`` (its prefix's entry in :mod:`mmds.envs.families`); MmdsError if unknown."""
+        return family_of(str(self.env))
 
 
 def resolved(cfg: EvalConfig) -> EvalConfig:
-    """``cfg`` with the task family's defaults in place of its zeros (size, eval schedule, frame stack)."""
-    d = TASK_DEFAULTS[cfg.family]
-    size = cfg.size if cfg.size else d["size"]
+    """``cfg`` with the task family's defaults in place of its zeros (size, cameras, eval schedule, frame stack)."""
+    d = cfg.family.defaults
+    size = cfg.size if cfg.size else d.size
     if isinstance(size, list | tuple):
         size = (int(size[0]), int(size[1]))
         size = size[0] if size[0] == size[1] else size
-    cams = tuple(cfg.cameras) or (("head",) if cfg.family == "nav" else ())
-    return dataclasses.replace(cfg, size=size, cameras=cams, eval_every=cfg.eval_every or d["eval_every"],
-                               eval_episodes=cfg.eval_episodes or d["eval_episodes"],
+    cams = tuple(cfg.cameras) or tuple(d.cameras)
+    return dataclasses.replace(cfg, size=size, cameras=cams, eval_every=cfg.eval_every or d.eval_every,
+                               eval_episodes=cfg.eval_episodes or d.eval_episodes,
                                frame_stack=cfg.frame_stack or (1 if cfg.encoder == "got" else 3))
 
 
@@ -88,16 +84,14 @@ def agent_config(cfg: EvalConfig):
     bad = sorted(set(cfg.options) - known)
     if bad:
         raise MmdsError(f"unknown {cfg.algo} option {bad[0]!r}: choose from {', '.join(sorted(known))}")
-    key = "nav" if cfg.family == "nav" else cfg.env.removeprefix("dmc:").split("-")[0]
-    per_task = SAC_TASK_DEFAULTS.get(key, {}) if cfg.algo == "sac" else {}
+    family = cfg.family
+    domain = cfg.env.removeprefix("dmc:").split("-")[0] if family.prefix == "dmc" else None
+    per_task = (dict(family.defaults.sac) | SAC_TASK_DEFAULTS.get(domain, {})) if cfg.algo == "sac" else {}
     return cls(**(per_task | cfg.options))
 
 
 def check(cfg: EvalConfig) -> None:
     """Every user mistake we can see before starting, as one-line errors."""
-    from mmds.envs import check_env_id
-    from mmds.envs.conditions import get_condition
-
     cfg = resolved(cfg)
     if cfg.algo not in ALGOS:
         raise choose("algorithm", cfg.algo, ALGOS)
@@ -112,8 +106,9 @@ def check(cfg: EvalConfig) -> None:
             raise MmdsError(f"{name} must be at least 1, got {v}")
     check_env_id(cfg.env, cfg.env_options)
     for c in (cfg.condition, *cfg.eval_conditions):
-        if get_condition(c).layouts and cfg.family != "nav":
-            raise MmdsError(f"condition {c!r}: layouts= applies to nav: tasks only")
+        if get_condition(c).layouts and not cfg.family.layouts:
+            owners = ", ".join(f"{p}:" for p in families_with_layouts()) or "no"
+            raise MmdsError(f"condition {c!r}: layouts= applies to {owners} tasks only")
     if cfg.fusion not in ("early", "parallel", "late"):
         raise choose("--fusion", cfg.fusion, ("early", "parallel", "late"))
     if cfg.frame_stack < 1:
@@ -122,10 +117,10 @@ def check(cfg: EvalConfig) -> None:
         raise MmdsError("--eval-conditions is empty: give at least one, e.g. normal")
     agent_config(cfg)
     if cfg.aux:
-        from mmds.finetune.joint import AUX_METHODS
+        from mmds.pretrain import registry
 
-        if cfg.aux not in AUX_METHODS:
-            raise choose("--aux method", cfg.aux, AUX_METHODS)
+        if cfg.aux not in registry.aux_names():
+            raise choose("--aux method", cfg.aux, registry.aux_names())
         fresh = cfg.encoder == "scratch"
         if cfg.algo != "sac" or (not fresh and (cfg.mode != "finetune" or cfg.encoder in KINDS)):
             raise MmdsError("--aux trains a method's losses jointly with SAC: it needs --algo sac and either "

@@ -21,30 +21,40 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from mmds.checkpoint import load_checkpoint
 from mmds.errors import MmdsError, choose
+from mmds.pretrain import registry
+from mmds.pretrain.build import build_method
+from mmds.pretrain.registry import PretrainMethod
+from mmds.pretrain.trainer import PretrainConfig
 
-AUX_METHODS = ("a2c", "ae", "curl", "ddm", "deepmdp", "dmr")
 #: method options that only shape offline batches: jointly, the replay batch is SAC's (``--option
 #: batch_size``) and DDM's masking is the environment's (``--condition occlusion``)
 OFFLINE_ONLY = ("batch_size", "mask_ratio", "updates_per_batch")
 
 
-def _pretrain_config(method: str, options: dict, seed: int):
-    from mmds.pretrain.trainer import PretrainConfig
+def __getattr__(name: str) -> tuple[str, ...]:
+    """``AUX_METHODS``: the registered methods that train jointly (:func:`mmds.pretrain.registry.aux_names`)."""
+    if name == "AUX_METHODS":
+        return registry.aux_names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
+
+def _pretrain_config(method: str, options: dict, seed: int) -> PretrainConfig:
     return PretrainConfig(method=method, encoder="auto", options=dict(options), seed=seed)
 
 
-def build_aux(method: str, source, action_dim: int, options: dict, seed: int, device):
-    """The method module whose ``export_encoder()`` becomes the agent's encoder (see module doc)."""
-    from mmds.pretrain.build import build_method
-
-    if method not in AUX_METHODS:
-        raise choose("--aux method", method, AUX_METHODS)
+def build_aux(method: str, source: Any, action_dim: int, options: dict, seed: int,
+              device: torch.device | str) -> PretrainMethod:
+    """The method module whose ``export_encoder()`` becomes the agent's encoder (see module doc);
+    ``source``: the resolved ``--encoder`` (:class:`mmds.finetune.observe.Source`)."""
+    aux = registry.aux_names()
+    if method not in aux:
+        raise choose("--aux method", method, aux)
     offline = sorted(set(options) & set(OFFLINE_ONLY))
     if offline:
         raise MmdsError(f"--aux-option {offline[0]} only applies to offline pretraining: jointly the batch is SAC's "
@@ -53,9 +63,7 @@ def build_aux(method: str, source, action_dim: int, options: dict, seed: int, de
     if source.kind != "path":  # fresh: the method's own encoder on the environment's streams
         streams = {f: c * source.frame_stack for f, c in source.streams.items()}
         pcfg = _pretrain_config(method, options, seed)
-        m, mcfg = build_method(pcfg, streams, rgb, (source.size, source.size), action_dim, device)
-        m.cfg = mcfg
-        return m
+        return build_method(pcfg, streams, rgb, (source.size, source.size), action_dim, device)[0]
     run = Path(source.path).parent
     if not (run / "checkpoint.pt").is_file() or not (run / "config.json").is_file():
         raise MmdsError(f"--aux: {run} holds no pretraining checkpoint.pt / config.json next to the encoder "
@@ -70,19 +78,19 @@ def build_aux(method: str, source, action_dim: int, options: dict, seed: int, de
     if int(resolved["action_dim"]) != action_dim:
         raise MmdsError(f"--aux: {run} was pretrained with {resolved['action_dim']}-d actions, the task has "
                         f"{action_dim}")
-    m, mcfg = build_method(pcfg, resolved["streams"], rgb, tuple(resolved["image_size"]), action_dim, device)
+    m = build_method(pcfg, resolved["streams"], rgb, tuple(resolved["image_size"]), action_dim, device)[0]
     m.load_state_dict(load_checkpoint(run / "checkpoint.pt", device)["model"])
-    m.cfg = mcfg
     return m
 
 
-def aux_optimizer(method, weight: float) -> torch.optim.Adam:
+def aux_optimizer(method: PretrainMethod, weight: float) -> torch.optim.Adam:
     """The method's own Adam. Adam is invariant to a loss's scale, so a loss weight would change
     nothing here: ``--aux-weight`` scales the method's learning rate instead."""
-    return torch.optim.Adam(method.trainable(), lr=method.cfg.lr * weight)
+    return torch.optim.Adam(method.trainable(), lr=method.lr * weight)
 
 
-def aux_step(method, opt: torch.optim.Optimizer, batch: dict, gen: torch.Generator, bf16: bool = False) -> float:
+def aux_step(method: PretrainMethod, opt: torch.optim.Optimizer, batch: dict, gen: torch.Generator,
+             bf16: bool = False) -> float:
     """One step of the method's loss on ``batch`` (obs, next_obs, action, reward); returns the loss.
     ``bf16``: under bf16 autocast (as ``mmds pretrain --precision bf16``; weights stay float32)."""
     device = next(iter(batch["obs"].values())).device.type
@@ -91,7 +99,6 @@ def aux_step(method, opt: torch.optim.Optimizer, batch: dict, gen: torch.Generat
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
-    for hook in ("after_step", "after_batch"):
-        if hasattr(method, hook):
-            getattr(method, hook)()
+    method.after_step()
+    method.after_batch()  # each replay batch is used once
     return float(loss.item())

@@ -34,7 +34,6 @@ from mmds.errors import MmdsError
 KINDS = ("scratch", "got", "random", "state", "blind")
 BLIND_DIM = 50
 GOAL = "observation.goal"
-GOT_DEPTH_CLIP = 5.0  # m (Depth Matters §3.5)
 
 
 class GoalConcat(torch.nn.Module):
@@ -150,7 +149,7 @@ def resolve(encoder: str, modalities: tuple[str, ...], cameras: tuple[str, ...],
                 enc = encoders.build("got", stacked, hw, **({"fusion": fusion, "gray": gray_streams} | opts))
             else:
                 enc = encoders.build("conv4", stacked, hw, **opts)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, MmdsError) as exc:
             raise MmdsError(f"--encoder-option for {encoder}: {str(exc).splitlines()[0][:160]}") from None
         return Source(encoder, mods, cams, size, frame_stack, streams, norm, enc)
     path = Path(encoder)

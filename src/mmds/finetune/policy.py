@@ -10,12 +10,18 @@ deterministically (tanh mean for SAC, the Gaussian mean clipped for PPO).
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from mmds.config import from_dict, opt
+from mmds.encoders import MAX_SIDE, MAX_WIDTH
 from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.finetune.ppo import PPOConfig
+from mmds.finetune.sac import SACConfig
+from mmds.kinds import JSON_BOOL, JSON_INT, JSON_STRS, PLAIN
 from mmds.policies import POLICY_FORMAT
 
 
@@ -130,30 +136,55 @@ class AgentPolicy:
         return (self.low + (a + 1) * 0.5 * (self.high - self.low)).astype(np.float32)
 
 
+@dataclass
+class AgentPolicyFile:
+    """``policy.json`` of a trained agent, read as a typed, bounded model: a policy folder may come
+    from anyone, so every size it asks to build is bounded before anything is allocated."""
+
+    LABEL = "a policy.json"
+
+    format: str = opt(help="mmds-policy/1.")
+    class_: str = opt(help="mmds.finetune.policy:AgentPolicy.", key="class")
+    algo: str = opt(help="sac or ppo.")
+    kind: str = opt(help="The --encoder kind.")
+    action_dim: int = opt(help="Action size.", kind=JSON_INT, bounds=(1, 256))
+    feature_dim: int = opt(help="Feature size.", kind=JSON_INT, bounds=(1, MAX_WIDTH))
+    frame_stack: int = opt(help="Frames stacked.", kind=JSON_INT, bounds=(1, 16))
+    size: object = opt(help="Image side or [height, width].", kind=PLAIN)
+    agent: dict = opt(help="The agent's options.", kind=PLAIN)
+    modalities: tuple[str, ...] = opt((), "Image modalities.", kind=JSON_STRS)
+    cameras: tuple[str, ...] = opt((), "Cameras.", kind=JSON_STRS)
+    streams: dict = opt({}, "Encoder input features -> channels per frame.", kind=PLAIN)
+    normalisation: dict = opt({}, "Per-stream input normalisation.", kind=PLAIN)
+    goal: bool = opt(False, "Reads the navigation goal.", kind=JSON_BOOL)
+    discrete: int = opt(0, "Discrete actions (0: continuous).", kind=JSON_INT, bounds=(0, 64))
+    env: str = opt("", "The task it was trained on.")
+    action_repeat: int | None = opt(None, "Its action repeat.", kind=JSON_INT, bounds=(1, 1000))
+    observation: tuple[str, ...] = opt((), "Observation keys it reads.", kind=JSON_STRS)
+
+    def check(self) -> AgentPolicyFile:
+        if self.algo not in ("sac", "ppo"):
+            raise MmdsError(f"algo {self.algo[:20]!r} is not sac or ppo")
+        sides = self.size if isinstance(self.size, list) and len(self.size) == 2 else [self.size]
+        if not all(type(v) is int and 1 <= v <= MAX_SIDE for v in sides):
+            raise MmdsError(f"size must be an integer or [height, width] from 1 to {MAX_SIDE}")
+        fields = {f.name for f in dataclasses.fields(SACConfig if self.algo == "sac" else PPOConfig)}
+        if not isinstance(self.agent, dict) or set(self.agent) - fields:
+            raise MmdsError(f"agent options must be {self.algo}'s")
+        if any(type(v) is int and abs(v) > 1 << 20 for v in self.agent.values()) or \
+                not isinstance(self.agent.get("hidden", 1), int) or self.agent.get("hidden", 1) > MAX_WIDTH:
+            raise MmdsError(f"an agent size is above the limits (hidden at most {MAX_WIDTH})")
+        if not isinstance(self.normalisation, dict):
+            raise MmdsError("normalisation must be a mapping")
+        if not isinstance(self.streams, dict) or len(self.streams) > 16 or not all(
+                isinstance(k, str) and type(c) is int and 1 <= c <= 64 for k, c in self.streams.items()):
+            raise MmdsError("streams must map at most 16 features to 1 to 64 channels")
+        return self
+
+
 def _check_config(config: dict, path: Path) -> None:
-    """A policy folder may come from anyone: the sizes it asks to build are bounded, its agent options
-    are the agent's own, before anything is allocated."""
-    from mmds.encoders import MAX_SIDE, MAX_WIDTH
-    from mmds.finetune.ppo import PPOConfig
-    from mmds.finetune.sac import SACConfig
-
-    def bad(what: str) -> MmdsRuntimeError:
-        return MmdsRuntimeError(f"{path}/policy.json: {what}: not a policy mmds exported (refusing to load it)")
-
-    if config.get("algo") not in ("sac", "ppo"):
-        raise bad(f"algo {str(config.get('algo'))[:20]!r} is not sac or ppo")
-    for key, hi in (("action_dim", 256), ("feature_dim", MAX_WIDTH), ("frame_stack", 16)):
-        if type(config.get(key)) is not int or not 1 <= config[key] <= hi:
-            raise bad(f"{key} must be an integer from 1 to {hi}")
-    size = config.get("size")
-    sides = size if isinstance(size, list) and len(size) == 2 else [size]
-    if not all(type(v) is int and 1 <= v <= MAX_SIDE for v in sides):
-        raise bad(f"size must be an integer or [height, width] from 1 to {MAX_SIDE}")
-    if type(config.get("discrete", 0)) is not int or not 0 <= config.get("discrete", 0) <= 64:
-        raise bad("discrete must be an integer from 0 to 64")
-    agent = config.get("agent")
-    fields = {f.name for f in dataclasses.fields(SACConfig if config["algo"] == "sac" else PPOConfig)}
-    if not isinstance(agent, dict) or set(agent) - fields:
-        raise bad(f"agent options must be {config['algo']}'s")
-    if any(type(v) is int and abs(v) > 1 << 20 for v in agent.values()) or agent.get("hidden", 1) > MAX_WIDTH:
-        raise bad(f"an agent size is above the limits (hidden at most {MAX_WIDTH})")
+    """``config`` read through :class:`AgentPolicyFile`, or one line that refuses the folder."""
+    try:
+        from_dict(AgentPolicyFile, config, f"{path}/policy.json")
+    except MmdsError as exc:
+        raise MmdsRuntimeError(f"{exc}: not a policy mmds exported (refusing to load it)") from None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -86,8 +87,6 @@ def read_jsonl(p: Path) -> list[dict]:
 
 
 def write_csv(rows: list[dict], p: Path) -> None:
-    import csv
-
     keys = list(dict.fromkeys(k for r in rows for k in r))
     with open(p, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=keys)

@@ -6,9 +6,10 @@ Per run and evaluation condition: the final return of every seed (the last evalu
 2021, rliable): seeds are resampled with replacement within each task (stratum), the IQM is
 recomputed per resample, and the 2.5 / 97.5 percentiles are the interval. Writes
 ``report.json``, ``report.csv``, ``report.md`` and ``curves.png`` (all runs' learning curves, one
-panel per condition). Navigation runs (``nav:``) also get, per run and condition, the success rate,
-SPL and collisions per episode of the last evaluation (mean ± std over seeds and IQM with the same
-interval) beside the return, and ``curves_success_rate.png`` / ``curves_spl_mean.png``.
+panel per condition). Runs of an env family with metrics (:mod:`mmds.envs.families`; nav: the success
+rate, SPL and collisions per episode) also get, per run and condition, each metric of the last
+evaluation (mean ± std over seeds and IQM with the same interval) beside the return, and the
+family's curves (nav: ``curves_success_rate.png`` / ``curves_spl_mean.png``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmds.envs.families import EnvFamily, family_of
 from mmds.errors import MmdsError
 
 
@@ -50,12 +52,33 @@ def _run_scores(run: Path) -> tuple[dict, dict[str, list[float]]]:
     return s, scores
 
 
-#: evaluation-row keys of nav runs reported beside the return (name in the table)
-NAV_COLUMNS = {"success_rate": "success", "spl_mean": "SPL", "collisions_mean": "collisions"}
+def _family(env: str) -> EnvFamily | None:
+    """The env family of a run's ``env``; None for a family not registered in this process (its run
+    is reported by its return alone)."""
+    try:
+        return family_of(env)
+    except MmdsError:
+        return None
 
 
-def _nav_scores(run: Path) -> dict[str, dict[str, list[float]]]:
-    """condition -> metric -> the last evaluation's value per seed (nav runs; {} otherwise)."""
+def report_columns(rows: list[dict]) -> dict[str, str]:
+    """Evaluation-row key -> column label of the family metrics the report ``rows`` carry (nav:
+    ``{"success_rate": "success", "spl_mean": "SPL", "collisions_mean": "collisions"}``), in the order
+    of the families' first rows and their metrics."""
+    fams: dict[str, EnvFamily] = {}
+    for r in rows:
+        if (f := _family(r.get("env", ""))) is not None:
+            fams.setdefault(f.prefix, f)
+    cols: dict[str, str] = {}
+    for f in fams.values():
+        for k, label in f.columns.items():
+            if any(f"{k}_mean" in r for r in rows):
+                cols.setdefault(k, label)
+    return cols
+
+
+def _metric_scores(run: Path, keys: list[str]) -> dict[str, dict[str, list[float]]]:
+    """condition -> metric -> the last evaluation's value per seed, for the evaluation-row ``keys``."""
     from mmds.finetune.records import read_jsonl
 
     out: dict[str, dict[str, list[float]]] = {}
@@ -64,7 +87,7 @@ def _nav_scores(run: Path) -> dict[str, dict[str, list[float]]]:
         for r in read_jsonl(d / "metrics.jsonl"):
             last[r["condition"]] = r
         for cond, r in last.items():
-            for k in NAV_COLUMNS:
+            for k in keys:
                 if k in r:
                     out.setdefault(cond, {}).setdefault(k, []).append(float(r[k]))
     return out
@@ -78,8 +101,8 @@ def _stats(vals: list[float], reps: int, seed: int, prefix: str) -> dict:
 
 
 def report(runs: list[str | Path], out: str | Path, reps: int = 2000, seed: int = 0) -> dict:
-    from mmds.datasets.layout import write_json_atomic
     from mmds.finetune.records import plot_curves
+    from mmds.fsio import write_json_atomic
 
     if not runs:
         raise MmdsError("give at least one run folder (the --out of `mmds eval`)")
@@ -88,17 +111,19 @@ def report(runs: list[str | Path], out: str | Path, reps: int = 2000, seed: int 
         if not p.is_dir():
             raise MmdsError(f"{p}: no such run folder")
     out = Path(out)
-    rows, labels, nav = [], [], False
+    rows, labels, curves = [], [], {}
     for p in paths:
         s, scores = _run_scores(p)
         labels.append(s.get("label") or p.name)
-        extra = _nav_scores(p)
+        family = _family(s["env"])
+        columns = list(family.columns) if family else []
+        extra = _metric_scores(p, columns)
         for cond, vals in scores.items():
             row = {"run": labels[-1], "path": str(p.resolve()), "env": s["env"], "condition": cond,
                    "seeds": len(vals), **_stats(vals, reps, seed, ""), "frames": s["frames"], "scores": vals}
-            for k in NAV_COLUMNS:
+            for k in columns:
                 if k in extra.get(cond, {}):
-                    nav = True
+                    curves |= dict.fromkeys(family.curves)
                     row |= _stats(extra[cond][k], reps, seed, f"{k}_") | {f"{k}_scores": extra[cond][k]}
             rows.append(row)
     out.mkdir(parents=True, exist_ok=True)
@@ -113,19 +138,19 @@ def report(runs: list[str | Path], out: str | Path, reps: int = 2000, seed: int 
     (out / "report.md").write_text(markdown_table(rows))
     plot_curves(paths, out / "curves.png", labels=labels)
     figures = [str((out / "curves.png").resolve())]
-    if nav:
-        for k in ("success_rate", "spl_mean"):
-            plot_curves(paths, out / f"curves_{k}.png", labels=labels, metric=k)
-            figures.append(str((out / f"curves_{k}.png").resolve()))
+    for k in curves:  # the families' metric curves (nav: success_rate, spl_mean)
+        plot_curves(paths, out / f"curves_{k}.png", labels=labels, metric=k)
+        figures.append(str((out / f"curves_{k}.png").resolve()))
     return {"rows": rows, "out": str(out.resolve()), "table": str((out / "report.md").resolve()),
             "figure": figures[0], "figures": figures}
 
 
 def markdown_table(rows: list[dict]) -> str:
-    nav = [k for k in NAV_COLUMNS if any(f"{k}_mean" in r for r in rows)]
+    """report.md: one line per run and condition, the return and each family metric (:func:`report_columns`)."""
+    cols = report_columns(rows)
     head = "| run | condition | seeds | return mean ± std | IQM [95% CI] |" + "".join(
-        f" {NAV_COLUMNS[k]} mean ± std | {NAV_COLUMNS[k]} IQM [95% CI] |" for k in nav)
-    head += "\n|" + "---|" * (5 + 2 * len(nav)) + "\n"
+        f" {label} mean ± std | {label} IQM [95% CI] |" for label in cols.values())
+    head += "\n|" + "---|" * (5 + 2 * len(cols)) + "\n"
 
     def cells(r: dict, p: str, fmt: str) -> str:
         if r.get(f"{p}mean") is None:
@@ -134,5 +159,5 @@ def markdown_table(rows: list[dict]) -> str:
                 f"[{r[f'{p}iqm_ci_low']:{fmt}}, {r[f'{p}iqm_ci_high']:{fmt}}] |")
 
     body = "".join(f"| {r['run']} | {r['condition']} | {r['seeds']} |" + cells(r, "", ".1f")
-                   + "".join(cells(r, f"{k}_", ".2f") for k in nav) + "\n" for r in rows)
+                   + "".join(cells(r, f"{k}_", ".2f") for k in cols) + "\n" for r in rows)
     return head + body

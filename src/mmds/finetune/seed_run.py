@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -12,11 +13,11 @@ import torch
 
 from mmds.checkpoint import load_checkpoint, save_checkpoint
 from mmds.device import resolve_device
+from mmds.envs.families import Metric, family_of, registered_families
 from mmds.finetune.config import EVAL_SEED_OFFSET, EvalConfig, agent_config
 from mmds.finetune.observe import (
     BLIND_DIM,
     GOAL,
-    GOT_DEPTH_CLIP,
     SCRATCH_MODALITIES,
     ObservationPipe,
     Source,
@@ -100,20 +101,26 @@ def make_eval_env(cfg: EvalConfig, source: Source, condition: str, seed: int):
                     env_options=dict(cfg.env_options))
 
 
-#: info keys of nav tasks logged per episode (evaluation means, training rows)
-NAV_METRICS = ("success", "spl", "collisions", "path_length")
+#: info keys of nav tasks logged per episode (training rows of sac_loop.py; kept for it: the family's
+#: ``metric_keys`` are the general form)
+NAV_METRICS = family_of("nav:pointgoal").metric_keys
 
 
-def episode_metrics(infos: list[dict]) -> dict:
-    """Means (and success rate) over episodes' final infos that carry nav metrics; {} otherwise."""
-    infos = [i for i in infos if "success" in i]
-    if not infos:
-        return {}
+def episode_metrics(infos: list[dict], metrics: Sequence[Metric] | None = None) -> dict:
+    """Means (and rates) over episodes' final infos of the env family's metrics, e.g. nav's
+    ``success_rate``, ``success_std``, ``spl_mean``, ``spl_std`` ...; {} without them.
+
+    ``metrics``: the family's (``EnvFamily.metrics``); None: those of every registered family.
+    Each metric is averaged over the infos that carry it.
+    """
+    if metrics is None:
+        metrics = [m for f in registered_families().values() for m in f.metrics]
     out = {}
-    for k in NAV_METRICS:
-        v = np.array([float(i[k]) for i in infos])
-        name = "success_rate" if k == "success" else f"{k}_mean"
-        out[name], out[name.replace("_rate", "").replace("_mean", "") + "_std"] = float(v.mean()), float(v.std())
+    for m in metrics:
+        vals = [float(i[m.key]) for i in infos if m.key in i]
+        if vals:
+            v = np.array(vals)
+            out[m.row], out[m.std_row] = float(v.mean()), float(v.std())
     return out
 
 
@@ -166,8 +173,8 @@ class SeedRun:
     def _depth_clip(cfg: EvalConfig, seed: int) -> float:
         if "depth" not in (cfg.modalities or SCRATCH_MODALITIES) or cfg.encoder not in ("scratch", "random", "got"):
             return 1.0
-        if cfg.family == "nav":
-            return GOT_DEPTH_CLIP  # Depth Matters §3.5: depth clipped at 5 m, then scaled to [0, 1]
+        if cfg.family.defaults.depth_clip is not None:
+            return cfg.family.defaults.depth_clip  # nav: Depth Matters §3.5, clipped at 5 m, then scaled to [0, 1]
         from mmds.envs import make_env
 
         env = make_env(cfg.env, modalities=("state",), seed=seed)
@@ -229,7 +236,8 @@ class SeedRun:
             self.log("metrics.jsonl", {"frame": label, "frame_actual": self.frame, "condition": cond,
                                        "return_mean": float(np.mean(returns)),
                                        "return_std": float(np.std(returns)), "episodes": len(returns),
-                                       **episode_metrics(finals), "time": round(time.perf_counter() - self.t0, 2)})
+                                       **episode_metrics(finals, self.cfg.family.metrics),
+                                       "time": round(time.perf_counter() - self.t0, 2)})
 
     def maybe_evaluate(self) -> None:
         while self.frame >= self.next_eval and self.next_eval < self.cfg.frames:
@@ -272,8 +280,8 @@ class SeedRun:
     def finish(self) -> dict:
         from safetensors.torch import save_file
 
-        from mmds.datasets.layout import write_json_atomic
         from mmds.finetune.policy import export_policy
+        from mmds.fsio import write_json_atomic
 
         export_policy(self, self.folder / "policy")
         critic = self.agent.critic if self.cfg.algo == "sac" else self.agent.v

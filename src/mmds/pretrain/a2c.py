@@ -27,11 +27,19 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from mmds.encoders.inputs import IMAGENET
+from mmds.pretrain.registry import MethodBase, register_method
+
+if TYPE_CHECKING:
+    from mmds.pretrain.build import BuildContext
 
 
 @dataclass
@@ -53,7 +61,22 @@ class A2CConfig:
         return 0.01 if encoder == "sagan" else 1e-3
 
 
-class A2C(nn.Module):
+def build_a2c(ctx: BuildContext) -> A2C:
+    """Table 1's Normalize of RGB inside the encoder (so that it is exported), the lr for the
+    encoder, whether the encoder really has attention, and the queue capped at the training frames."""
+    cfg = ctx.config
+    cfg.lr = cfg.lr if cfg.lr is not None else cfg.default_lr(ctx.arch)
+    cfg.attention = ctx.arch == "sagan" and not ctx.cfg.no_attention  # what the encoder really has
+    encoder = ctx.encoder(input_norm={k: IMAGENET for k in ctx.rgb})
+    return A2C(encoder, ctx.streams, ctx.rgb, cfg, seed=ctx.seed, n_frames=ctx.n_frames)
+
+
+@register_method("a2c", config=A2CConfig, encoders=("conv4", "sagan"), auto_encoder="sagan", aux=True,
+                 help="A2C, attention-augmented MoCo contrast, Table 1 augmentations; paper encoder sagan",
+                 build=build_a2c)
+class A2C(MethodBase, nn.Module):
+    """Query and momentum key encoders, the queue of negatives and Eq. 1 (see the module docstring)."""
+
     batch_kind = "obs"
 
     def __init__(self, encoder: nn.Module, streams: dict[str, int], rgb_streams: list[str], cfg: A2CConfig,
@@ -61,6 +84,8 @@ class A2C(nn.Module):
         super().__init__()
         self.cfg, self.streams, self.rgb_streams = cfg, dict(streams), list(rgb_streams)
         self.notes: list[str] = []
+        self._last_keys: torch.Tensor | None = None  # the last batch's keys, and their dataset frames
+        self._last_index: torch.Tensor | None = None
         if n_frames is not None and cfg.queue_size > n_frames:
             self.notes.append(f"a2c: queue_size {cfg.queue_size} is more than the {n_frames} distinct training frames "
                               f"(keys of the positive's own frame would be negatives): capped at {n_frames}")
@@ -77,7 +102,11 @@ class A2C(nn.Module):
         self.register_buffer("queue_ptr", torch.zeros(1, dtype=torch.long))
         self._views_of = None
 
-    def trainable(self):
+    @property
+    def updates_per_batch(self) -> int:
+        return self.cfg.updates_per_batch
+
+    def trainable(self) -> list[nn.Parameter]:
         return list(self.encoder_q.parameters()) + list(self.head_q.parameters())
 
     # ---- augmentations (Table 1), the same geometry for every stream of a view --------------
@@ -154,6 +183,11 @@ class A2C(nn.Module):
         for pk, pq in zip(list(self.encoder_k.parameters()) + list(self.head_k.parameters()),
                           list(self.encoder_q.parameters()) + list(self.head_q.parameters()), strict=True):
             pk.mul_(m).add_(pq.detach(), alpha=1 - m)
+
+    def gather_batch(self, gather: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        """torchrun: every process's keys (and their frames) go into every queue (MoCo's all-gather)."""
+        if self._last_keys is not None:
+            self._last_keys, self._last_index = gather(self._last_keys), gather(self._last_index)
 
     @torch.no_grad()
     def after_batch(self) -> None:

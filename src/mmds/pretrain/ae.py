@@ -22,6 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mmds.pretrain.registry import MethodBase, register_method
+
 
 @dataclass
 class AEConfig:
@@ -47,7 +49,11 @@ class StreamDecoder(nn.Module):
         return F.interpolate(self.net(x), size=self.size, mode="bilinear", align_corners=False)
 
 
-class AutoEncoder(nn.Module):
+@register_method("ae", config=AEConfig, encoders=("conv4", "sagan", "got"), aux=True,
+                 help="autoencoder baseline, every stream reconstructed from the features")
+class AutoEncoder(MethodBase, nn.Module):
+    """The encoder and one decoder per stream (see the module docstring)."""
+
     batch_kind = "obs"
 
     def __init__(self, encoder: nn.Module, cfg: AEConfig, streams: dict[str, int], image_size, **_):
@@ -56,7 +62,7 @@ class AutoEncoder(nn.Module):
         self.decoders = nn.ModuleDict({k.replace(".", "__"): StreamDecoder(encoder.feature_dim, c, image_size)
                                        for k, c in streams.items()})
 
-    def trainable(self):
+    def trainable(self) -> list[nn.Parameter]:
         return list(self.parameters())
 
     def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mmds.pretrain.augment import ema_update, random_shift
+from mmds.pretrain.registry import MethodBase, register_method
 
 
 @dataclass
@@ -28,7 +29,11 @@ class CURLConfig:
     pad: int = 4
 
 
-class CURL(nn.Module):
+@register_method("curl", config=CURLConfig, encoders=("conv4", "sagan", "got"), aux=True,
+                 help="CURL baseline, bilinear InfoNCE with a momentum key encoder")
+class CURL(MethodBase, nn.Module):
+    """f_q, the momentum f_k and the bilinear W (see the module docstring)."""
+
     batch_kind = "obs"
 
     def __init__(self, encoder: nn.Module, cfg: CURLConfig, **_):
@@ -38,7 +43,7 @@ class CURL(nn.Module):
         self.encoder_k = copy.deepcopy(encoder).requires_grad_(False)
         self.W = nn.Parameter(torch.rand(encoder.feature_dim, encoder.feature_dim) * 0.01)
 
-    def trainable(self):
+    def trainable(self) -> list[nn.Parameter]:
         return list(self.encoder_q.parameters()) + [self.W]
 
     def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:

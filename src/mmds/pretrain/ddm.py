@@ -25,11 +25,17 @@ environment's ``--condition occlusion``, as in the paper. Exported encoder: the 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
+from mmds import encoders
 from mmds.encoders import module_key
+from mmds.pretrain.registry import MethodBase, register_method
+
+if TYPE_CHECKING:
+    from mmds.pretrain.build import BuildContext
 
 
 @dataclass
@@ -50,10 +56,21 @@ def head(i: int, o: int, h: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, o))
 
 
-class DDM(nn.Module):
+def build_ddm(ctx: BuildContext) -> DDM:
+    """Per-modality trunks of the chosen architecture, dissected (Appendix B.1 with ``ddm`` trunks)."""
+    encoder = encoders.build("dissected", ctx.streams, ctx.image_size, trunk=ctx.arch)
+    return DDM(encoder, ctx.config, action_dim=ctx.action_dim)
+
+
+@register_method("ddm", config=DDMConfig, encoders=("ddm", "conv4", "sagan"), auto_encoder="ddm", aux=True,
+                 help="DDM, dissected consistent / inconsistent dynamics, Eqs. 4-12; paper encoder its ddm trunks",
+                 build=build_ddm)
+class DDM(MethodBase, nn.Module):
+    """The heads F_i, G_i, P_i and R on the dissected encoder (see the module docstring)."""
+
     batch_kind = "transition"
 
-    def __init__(self, encoder: nn.Module, cfg: DDMConfig, action_dim: int, **_):
+    def __init__(self, encoder: nn.Module, cfg: DDMConfig, action_dim: int, **_: object):
         super().__init__()
         self.cfg, self.encoder = cfg, encoder
         ks, f, h = encoder.streams, encoder.part_dim, cfg.hidden
@@ -63,7 +80,11 @@ class DDM(nn.Module):
         self.P = nn.ModuleDict({module_key(k): head(f + action_dim, f, h) for k in ks})
         self.R = head(d * f + action_dim, 1, h)
 
-    def trainable(self):
+    @property
+    def mask_ratio(self) -> float:
+        return self.cfg.mask_ratio
+
+    def trainable(self) -> list[nn.Parameter]:
         return list(self.parameters())
 
     def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mmds.pretrain.augment import ema_update
+from mmds.pretrain.registry import MethodBase, register_method
 
 
 @dataclass
@@ -32,7 +33,11 @@ def mlp(i: int, o: int, h: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, o))
 
 
-class DeepMDP(nn.Module):
+@register_method("deepmdp", config=DeepMDPConfig, encoders=("conv4", "sagan", "got"), aux=True,
+                 help="DeepMDP baseline, latent transition and reward")
+class DeepMDP(MethodBase, nn.Module):
+    """The encoder, its moving-average target, T and R (see the module docstring)."""
+
     batch_kind = "transition"
 
     def __init__(self, encoder: nn.Module, cfg: DeepMDPConfig, action_dim: int, **_):
@@ -43,7 +48,7 @@ class DeepMDP(nn.Module):
         self.transition = mlp(d + action_dim, d, cfg.hidden)
         self.reward = mlp(d + action_dim, 1, cfg.hidden)
 
-    def trainable(self):
+    def trainable(self) -> list[nn.Parameter]:
         return list(self.encoder.parameters()) + list(self.transition.parameters()) + list(self.reward.parameters())
 
     def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:

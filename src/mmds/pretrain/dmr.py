@@ -30,15 +30,22 @@ detaches it, so its contrastive term never trained an encoder; tested here). Los
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from mmds.encoders import module_key
+from mmds.errors import choose
 from mmds.pretrain.ae import StreamDecoder
 from mmds.pretrain.augment import ema_update
+from mmds.pretrain.registry import MethodBase, register_method
+
+if TYPE_CHECKING:
+    from mmds.pretrain.build import BuildContext
 
 SIMILARITIES = ("cosine", "dot")
 
@@ -63,15 +70,24 @@ class DMRConfig:
     mean_frame: bool = True  # D_i starts from the batch's mean frame (False: Eq. 10 as typeset)
 
 
-class DMR(nn.Module):
+def build_dmr(ctx: BuildContext) -> DMR:
+    """Phi_c reads the concatenated modalities (conv4's early fusion); Phi_i: ``ctx.sub_encoder``."""
+    encoder = ctx.encoder(fuse=True) if ctx.arch == "conv4" else ctx.encoder()
+    return DMR(encoder, ctx.config, streams=ctx.streams, image_size=ctx.image_size, action_dim=ctx.action_dim,
+               build=ctx.sub_encoder)
+
+
+@register_method("dmr", config=DMRConfig, encoders=("conv4", "sagan"), aux=True,
+                 help="DMR, co-features + per-modality noise, Eqs. 9-13", build=build_dmr)
+class DMR(MethodBase, nn.Module):
+    """Phi_c, the noise encoders Phi_i, decoders D_i, heads P and R, the ~ targets (module docstring)."""
+
     batch_kind = "transition"
 
-    def __init__(self, encoder: nn.Module, cfg: DMRConfig, streams: dict[str, int], image_size, action_dim: int,
-                 build=None, **_):
+    def __init__(self, encoder: nn.Module, cfg: DMRConfig, streams: dict[str, int], image_size: tuple[int, int],
+                 action_dim: int, build: Callable[[dict[str, int], int], nn.Module], **_: object):
         super().__init__()
         if cfg.similarity not in SIMILARITIES:
-            from mmds.errors import choose
-
             raise choose("dmr similarity", cfg.similarity, SIMILARITIES)
         self.cfg, self.streams = cfg, dict(streams)
         self.co = encoder  # Phi_c, built with fuse=True (early fusion of all streams)
@@ -83,7 +99,7 @@ class DMR(nn.Module):
         self.co_target = copy.deepcopy(self.co).requires_grad_(False)
         self.noise_target = copy.deepcopy(self.noise).requires_grad_(False)
 
-    def trainable(self):
+    def trainable(self) -> list[nn.Parameter]:
         return [p for n, p in self.named_parameters() if not n.startswith(("co_target.", "noise_target."))]
 
     def loss(self, batch: dict, gen: torch.Generator) -> tuple[torch.Tensor, dict]:

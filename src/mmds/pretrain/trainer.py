@@ -6,34 +6,52 @@
 temporary file and renamed, so the last good one always survives kill -9 or a NaN), ``loss.png``
 and ``encoder/`` (the exported encoder) at the end, and ``summary.json`` (with the exported
 encoder's feature spread on held-out episodes relative to its initialisation,
-:mod:`mmds.pretrain.spread`, and ``warnings``). A method is a module
-with ``batch_kind``, ``trainable()``, ``loss(batch, generator) -> (loss, metrics)``, optional
-``after_step()`` / ``after_batch()`` and ``export_encoder()``.
+:mod:`mmds.pretrain.spread`, and ``warnings``). A method is a
+:class:`~mmds.pretrain.registry.PretrainMethod` registered in :mod:`mmds.pretrain.registry`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from mmds import encoders
 from mmds.checkpoint import load_checkpoint
 from mmds.checkpoint import save_checkpoint as write_checkpoint
+from mmds.datasets.cache import DecodedCache, load_cache
+from mmds.datasets.loader import BatchLoader, LoaderConfig
 from mmds.device import resolve_device
+from mmds.encoders.got import GOT_DEPTH_CLIP
 from mmds.errors import MmdsError, MmdsRuntimeError, choose
+from mmds.fsio import write_json_atomic
+from mmds.perf import tune_malloc
+from mmds.pretrain import outputs, registry, spread
+from mmds.pretrain.build import build_method, resolve_encoder
+from mmds.pretrain.distributed import Dist, init_distributed
+from mmds.pretrain.outputs import MetricsLog
+from mmds.pretrain.registry import PretrainMethod
 from mmds.versions import versions
 
-METHODS = ("a2c", "dmr", "ddm", "curl", "ae", "deepmdp", "random")
+
+def __getattr__(name: str) -> tuple[str, ...]:
+    """``METHODS``: every registered method's name, in order (:func:`mmds.pretrain.registry.names`)."""
+    if name == "METHODS":
+        return registry.names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
 class PretrainConfig:
+    """Options of ``mmds pretrain`` (the same names on the command line and in ``--config`` files)."""
+
     method: str = "a2c"
     data: str = ""
     encoder: str = "auto"  # auto: the method's paper encoder (mmds.pretrain.build)
@@ -60,11 +78,59 @@ class PretrainConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
 
-def pretrain(cfg: PretrainConfig, progress=None) -> dict:
+@dataclass
+class _Run:
+    """One run's fixed parts: its options, process group, device and output folder."""
+
+    cfg: PretrainConfig
+    dist: Dist
+    device: torch.device
+    out: Path
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    @property
+    def bf16(self) -> bool:
+        """Losses under bf16 autocast (weights and optimiser state stay fp32)."""
+        return self.cfg.precision == "bf16" or (self.cfg.precision == "auto" and self.device.type == "cuda")
+
+
+@dataclass
+class _Data:
+    """The run's data: the decoded cache, the loader over the training episodes, the held-out ones."""
+
+    cache: DecodedCache
+    loader: BatchLoader
+    held: list[int]
+    streams: dict[str, int]  # feature -> input channels (stacked)
+    rgb: list[str]
+    action_dim: int
+
+    @property
+    def fingerprint(self) -> str:
+        return self.cache.meta["fingerprint"]
+
+
+@dataclass
+class _State:
+    """What the training loop advances and a checkpoint keeps."""
+
+    method: PretrainMethod
+    params: list[torch.nn.Parameter]
+    opt: torch.optim.Optimizer | None  # None: nothing to train (random)
+    gen: torch.Generator  # the method's augmentations
+    step: int = 0
+    data_position: dict | None = None  # the loader's sampler state before the next batch to train on
+
+
+def pretrain(cfg: PretrainConfig, progress: Callable[[int], None] | None = None) -> dict:
     """Train ``cfg.method`` on the dataset ``cfg.data``; returns the summary (also in summary.json).
     Under ``torchrun`` every process trains a data-parallel replica (:mod:`mmds.pretrain.distributed`)."""
-    if cfg.method not in METHODS:
-        raise choose("method", cfg.method, METHODS)
+    methods = registry.names()
+    if cfg.method not in methods:
+        raise choose("method", cfg.method, methods)
     if cfg.steps < 0:
         raise MmdsError("--steps must be at least 0")
     if cfg.precision not in ("auto", "bf16", "fp32"):
@@ -77,33 +143,48 @@ def pretrain(cfg: PretrainConfig, progress=None) -> dict:
         raise MmdsError(f"--resume: {out} holds no checkpoint.pt")
     if not cfg.data or not Path(cfg.data).is_dir():
         raise MmdsError(f"--data {cfg.data!r}: no such dataset folder")
-    from mmds.perf import tune_malloc
-    from mmds.pretrain.distributed import init_distributed
-
     tune_malloc()
 
     device = resolve_device(cfg.device)
     dist = init_distributed(device)
     device = dist.device(device)
     try:
-        summary = _pretrain(cfg, progress, dist, device, out, ckpt_path)
+        summary = _pretrain(_Run(cfg, dist, device, out), progress)
         dist.barrier()  # ranks leave together: a rank whose gloo threads are still live at exit can abort
         return summary
     finally:
         dist.close()  # no barrier after an exception: a rank that failed alone would wait for the others
 
 
-def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path: Path) -> dict:
-    from mmds.datasets.cache import load_cache
-    from mmds.datasets.layout import write_json_atomic
-    from mmds.datasets.loader import BatchLoader, LoaderConfig
-    from mmds.finetune.observe import GOT_DEPTH_CLIP
-    from mmds.pretrain.build import build_method, resolve_encoder
-    from mmds.pretrain.spread import holdout_episodes
-
+def _pretrain(run: _Run, progress: Callable[[int], None] | None) -> dict:
+    cfg, dist = run.cfg, run.dist
     arch = resolve_encoder(cfg.method, cfg.encoder, cfg.no_attention)
     if not 0 <= cfg.holdout < 1:
         raise MmdsError(f"--holdout must be in [0, 1), got {cfg.holdout}")
+    data = _load_data(run, arch)
+    st, mcfg, warnings = _setup(run, data)
+    dist.barrier()  # every rank has checked the output folder before rank 0 writes into it
+    if dist.main:
+        run.out.mkdir(parents=True, exist_ok=True)
+    resolved = _resolved(run, arch, data, mcfg)
+    if cfg.resume and run.ckpt_path.is_file():
+        _resume(run, data, st)
+    if dist.main:
+        write_json_atomic(run.out / "config.json", resolved)
+    st.data_position = data.loader.rng.bit_generator.state  # of the next batch to train on
+    t0 = time.perf_counter()
+    compute = _train(run, data, st, progress, t0)
+    if st.opt is None:
+        _save_checkpoint(run, data, st)
+    in_sync = dist.in_sync(st.method)
+    if not dist.main:
+        return {"rank": dist.rank, "steps": st.step, "replicas_in_sync": in_sync}
+    return _finish(run, data, st, arch, warnings, compute, t0, in_sync)
+
+
+def _load_data(run: _Run, arch: str) -> _Data:
+    """The cache (built by rank 0) and a loader over the training episodes."""
+    cfg, dist = run.cfg, run.dist
     if dist.main:
         load_cache(cfg.data)  # rank 0 builds the cache; the others wait, then open it
     dist.barrier()
@@ -113,147 +194,148 @@ def _pretrain(cfg: PretrainConfig, progress, dist, device, out: Path, ckpt_path:
     # the same normalised inputs the exported encoder will see; method augmentations come on top
     got = arch == "got"  # GoT reads the goal; its depth is clipped at 5 m (Depth Matters §3.5)
     lcfg = LoaderConfig(streams=cfg.streams, frame_stack=cfg.frame_stack, kind="obs", pad=0,
-                        seed=cfg.seed + 1000 * dist.rank, device=str(device), goal=got,
+                        seed=cfg.seed + 1000 * dist.rank, device=str(run.device), goal=got,
                         depth_clip=GOT_DEPTH_CLIP if got else None)
     n_ep = len(cache.episode_bounds)
-    held = holdout_episodes(n_ep, cfg.holdout)
+    held = spread.holdout_episodes(n_ep, cfg.holdout)
     loader = BatchLoader(cache, lcfg, episodes=[e for e in range(n_ep) if e not in held])
     streams = {k: loader.channels(k) for k in loader.streams}
     rgb = [k for k in loader.streams if k not in loader.depth and k not in loader.event_keys]
     action_dim = int(np.prod(cache.arrays["action"].shape[1:])) if "action" in cache.arrays else 0
+    return _Data(cache, loader, held, streams, rgb, action_dim)
+
+
+def _setup(run: _Run, data: _Data) -> tuple[_State, Any, list[str]]:
+    """The method (same initial weights on every rank), its batches, optimiser and generator;
+    also its config and the warnings so far."""
+    cfg, dist, loader = run.cfg, run.dist, data.loader
     n_frames = int(sum(hi - lo for lo, hi in loader.bounds))
-    method, mcfg = build_method(cfg, streams, rgb, loader.image_size, action_dim, device, n_frames=n_frames)
-    warnings = list(getattr(method, "notes", []))
-    loader.cfg.mask_ratio = float(getattr(mcfg, "mask_ratio", 0.0) or 0.0)
+    method, mcfg = build_method(cfg, data.streams, data.rgb, loader.image_size, data.action_dim, run.device,
+                                n_frames=n_frames)
+    warnings = list(method.notes)
+    loader.cfg.mask_ratio = float(method.mask_ratio or 0.0)
     if loader.cfg.mask_ratio and _recorded_occluded(cfg.data):
         warnings.append(f"{cfg.method}: the dataset was recorded under occlusion; the loader's mask_ratio "
                         f"{loader.cfg.mask_ratio} masks it again (--option mask_ratio=0 turns that off)")
-    batch_size = getattr(mcfg, "batch_size", 256) if mcfg else 256
-    if batch_size % dist.world:
-        raise MmdsError(f"--batch-size {batch_size} does not split over {dist.world} processes")
-    loader.cfg.batch_size = batch_size // dist.world  # per process; the global batch is batch_size
+    if method.batch_size % dist.world:
+        raise MmdsError(f"--batch-size {method.batch_size} does not split over {dist.world} processes")
+    loader.cfg.batch_size = method.batch_size // dist.world  # per process; the global batch is batch_size
     dist.broadcast_parameters(method)
-    loader.set_kind(getattr(method, "batch_kind", "obs"))
-    updates_per_batch = getattr(mcfg, "updates_per_batch", 1) if mcfg else 1
-    params = method.trainable() if hasattr(method, "trainable") else []
-    opt = torch.optim.Adam(params, lr=mcfg.lr) if params else None
+    loader.set_kind(method.batch_kind)
+    params = method.trainable()
+    opt = torch.optim.Adam(params, lr=method.lr) if params else None
     gen = torch.Generator().manual_seed(cfg.seed + 1 + 1000 * dist.rank)
-    step = 0
-    dist.barrier()  # every rank has checked the output folder before rank 0 writes into it
-    if dist.main:
-        out.mkdir(parents=True, exist_ok=True)
-    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and device.type == "cuda")
-    resolved = {"config": cfg.to_dict(), "encoder": arch, "held_out_episodes": held,
-                "method_config": dataclasses.asdict(mcfg) if mcfg else {},
-                "loader": dataclasses.asdict(loader.cfg), "streams": streams, "image_size": list(loader.image_size),
-                "dataset_fingerprint": cache.meta["fingerprint"], "versions": versions(), "command": sys.argv,
-                "world_size": dist.world, "precision": "bf16" if bf16 else "fp32", "action_dim": action_dim}
-    if cfg.resume and ckpt_path.is_file():
-        ck = load_checkpoint(ckpt_path, device)
-        _check_resume(ck, cfg, out, cache.meta["fingerprint"])
-        method.load_state_dict(ck["model"])
-        if opt is not None:
-            opt.load_state_dict(ck["optimizer"])
-        ranks = ck.get("ranks", [{"generator": ck["generator"], "loader_rng": ck["loader_rng"]}])
-        if len(ranks) != dist.world:
-            raise MmdsError(f"--resume: the checkpoint was written by {len(ranks)} process(es); resume with "
-                            f"{len(ranks)}, not {dist.world}")
-        gen.set_state(ranks[dist.rank]["generator"])
-        torch.set_rng_state(ck["torch_rng"])
-        loader.rng.bit_generator.state = ranks[dist.rank]["loader_rng"]
-        step = int(ck["step"])
-    if dist.main:
-        write_json_atomic(out / "config.json", resolved)
-    data_position = loader.rng.bit_generator.state  # of the next batch to train on
+    return _State(method, params, opt, gen), mcfg, warnings
 
-    def save_checkpoint():
-        ranks = dist.gather_objects({"generator": gen.get_state(), "loader_rng": data_position})
-        if not dist.main:
-            return
-        write_checkpoint({"model": method.state_dict(), "optimizer": opt.state_dict() if opt else None,
-                          "step": step, "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
-                          "loader_rng": data_position, "ranks": ranks, "config": cfg.to_dict(),
-                          "dataset_fingerprint": cache.meta["fingerprint"]}, ckpt_path)
 
-    loss_fn = getattr(method, "loss", None)  # the random baseline has none
-    if cfg.compile and loss_fn is not None:  # graph breaks (e.g. on the generator) run those parts eagerly
-        loss_fn = torch.compile(method.loss, backend=cfg.compile_backend)
-    t0, compute = time.perf_counter(), 0.0
-    board = _tensorboard(out) if dist.main and cfg.tensorboard else None
-    batches = iter(loader) if opt is not None and step < cfg.steps else None  # prefetching thread
-    metrics_file = open(out / "metrics.jsonl", "a") if dist.main else None  # noqa: SIM115 - closed below
+def _resolved(run: _Run, arch: str, data: _Data, mcfg: Any) -> dict:
+    """``config.json``: the options as resolved, the method's and the loader's configs, the data."""
+    loader = data.loader
+    return {"config": run.cfg.to_dict(), "encoder": arch, "held_out_episodes": data.held,
+            "method_config": dataclasses.asdict(mcfg) if mcfg else {},
+            "loader": dataclasses.asdict(loader.cfg), "streams": data.streams, "image_size": list(loader.image_size),
+            "dataset_fingerprint": data.fingerprint, "versions": versions(), "command": sys.argv,
+            "world_size": run.dist.world, "precision": "bf16" if run.bf16 else "fp32", "action_dim": data.action_dim}
+
+
+def _resume(run: _Run, data: _Data, st: _State) -> None:
+    """Continue from ``checkpoint.pt``: weights, optimiser, step, every RNG and the data position."""
+    dist = run.dist
+    ck = load_checkpoint(run.ckpt_path, run.device)
+    _check_resume(ck, run.cfg, run.out, data.fingerprint)
+    st.method.load_state_dict(ck["model"])
+    if st.opt is not None:
+        st.opt.load_state_dict(ck["optimizer"])
+    ranks = ck.get("ranks", [{"generator": ck["generator"], "loader_rng": ck["loader_rng"]}])
+    if len(ranks) != dist.world:
+        raise MmdsError(f"--resume: the checkpoint was written by {len(ranks)} process(es); resume with "
+                        f"{len(ranks)}, not {dist.world}")
+    st.gen.set_state(ranks[dist.rank]["generator"])
+    torch.set_rng_state(ck["torch_rng"])
+    data.loader.rng.bit_generator.state = ranks[dist.rank]["loader_rng"]
+    st.step = int(ck["step"])
+
+
+def _save_checkpoint(run: _Run, data: _Data, st: _State) -> None:
+    """Every rank's generator and data position; rank 0 writes them with the model and optimiser."""
+    ranks = run.dist.gather_objects({"generator": st.gen.get_state(), "loader_rng": st.data_position})
+    if not run.dist.main:
+        return
+    write_checkpoint({"model": st.method.state_dict(), "optimizer": st.opt.state_dict() if st.opt else None,
+                      "step": st.step, "generator": st.gen.get_state(), "torch_rng": torch.get_rng_state(),
+                      "loader_rng": st.data_position, "ranks": ranks, "config": run.cfg.to_dict(),
+                      "dataset_fingerprint": data.fingerprint}, run.ckpt_path)
+
+
+def _train(run: _Run, data: _Data, st: _State, progress: Callable[[int], None] | None, t0: float) -> float:
+    """Batches and updates until ``--steps`` (none for a method with nothing to train), with logs and
+    checkpoints; returns the seconds spent computing."""
+    cfg, dist = run.cfg, run.dist
+    loss_fn = st.method.loss
+    if cfg.compile and st.opt is not None:  # graph breaks (e.g. on the generator) run those parts eagerly
+        loss_fn = torch.compile(st.method.loss, backend=cfg.compile_backend)
+    log = MetricsLog(run.out, cfg.method, cfg.log_every, cfg.steps, t0, write=dist.main, tensorboard=cfg.tensorboard)
+    batches = iter(data.loader) if st.opt is not None and st.step < cfg.steps else None  # prefetching thread
+    compute, updates = 0.0, st.method.updates_per_batch
     try:
-        while opt is not None and step < cfg.steps:
+        while st.opt is not None and st.step < cfg.steps:
             batch = next(batches)
-            data_position = batch.pop("rng_state")
-            for _ in range(updates_per_batch):
-                if step >= cfg.steps:
+            st.data_position = batch.pop("rng_state")
+            for _ in range(updates):
+                if st.step >= cfg.steps:
                     break
                 tc = time.perf_counter()
-                with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
-                    loss, m = loss_fn(batch, gen)  # weights and optimiser state stay fp32
-                if not dist.all_finite(loss.item()):
-                    raise MmdsRuntimeError(f"loss became {loss.item()} at step {step}: training stopped, the last good "
-                                    f"checkpoint is {ckpt_path if ckpt_path.exists() else 'not written yet'}; "
-                                    "lower --lr or check the data")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                dist.average_gradients(params)
-                opt.step()
-                if hasattr(method, "after_step"):
-                    method.after_step()
+                metrics = _update(run, st, loss_fn, batch)
                 compute += time.perf_counter() - tc
-                step += 1
-                if metrics_file and (step % cfg.log_every == 0 or step == cfg.steps):
-                    metrics_file.write(json.dumps({"step": step, "time": round(time.perf_counter() - t0, 3), **m})
-                                       + "\n")
-                    metrics_file.flush()
-                    if board:
-                        for k, v in m.items():
-                            board.add_scalar(f"{cfg.method}/{k}", v, step)
+                st.step += 1
+                log.write(st.step, metrics)
                 if progress and dist.main:
                     progress(1)
-            if dist.active and getattr(method, "_last_keys", None) is not None:
-                method._last_keys = dist.gather_cat(method._last_keys)  # every rank's keys into the queue
-                method._last_index = dist.gather_cat(method._last_index)  # and the frames they are of
-            if hasattr(method, "after_batch"):
-                method.after_batch()
-            if step % cfg.checkpoint_every < updates_per_batch or step >= cfg.steps:
-                save_checkpoint()
+            if dist.active:
+                st.method.gather_batch(dist.gather_cat)  # e.g. every rank's keys into A2C's queue
+            st.method.after_batch()
+            if st.step % cfg.checkpoint_every < updates or st.step >= cfg.steps:
+                _save_checkpoint(run, data, st)
     finally:
-        if metrics_file:
-            metrics_file.close()
-        if board:
-            board.close()
-    if opt is None:
-        save_checkpoint()
-    in_sync = dist.in_sync(method)
-    if not dist.main:
-        return {"rank": dist.rank, "steps": step, "replicas_in_sync": in_sync}
-    from mmds import encoders
+        log.close()
+    return compute
 
-    enc = method.export_encoder()
+
+def _update(run: _Run, st: _State, loss_fn: Callable, batch: dict) -> dict[str, float]:
+    """One optimiser step of the method's loss (gradients averaged over the ranks); its metrics."""
+    with torch.autocast(device_type=run.device.type, dtype=torch.bfloat16, enabled=run.bf16):
+        loss, metrics = loss_fn(batch, st.gen)  # weights and optimiser state stay fp32
+    if not run.dist.all_finite(loss.item()):
+        last = run.ckpt_path if run.ckpt_path.exists() else "not written yet"
+        raise MmdsRuntimeError(f"loss became {loss.item()} at step {st.step}: training stopped, the last good "
+                               f"checkpoint is {last}; lower --lr or check the data")
+    st.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    run.dist.average_gradients(st.params)
+    st.opt.step()
+    st.method.after_step()
+    return metrics
+
+
+def _finish(run: _Run, data: _Data, st: _State, arch: str, warnings: list[str], compute: float, t0: float,
+            in_sync: bool) -> dict:
+    """Rank 0 after training: the exported encoder, loss.png, the feature spread and summary.json."""
+    cfg, out, loader = run.cfg, run.out, data.loader
+    enc = st.method.export_encoder()
     encoders.export(enc, out / "encoder", method=cfg.method, frame_stack=cfg.frame_stack,
-                    normalisation=_normalisation(loader), dataset=str(Path(cfg.data).resolve()),
-                    dataset_fingerprint=cache.meta["fingerprint"], steps=step)
-    _plot_losses(out)
-    spread = _spread(cfg, cache, loader, held, enc, streams, rgb, action_dim, device)
-    if spread["collapsed"]:
-        warnings.append(f"feature spread {spread['relative']:.3g}x the fresh encoder's on {spread['on']}: the "
-                        "encoder's features barely change from frame to frame (collapsed); do not trust results "
-                        "built on it")
-    elif spread["offset_dominated"]:
-        warnings.append(f"the direction of the features spreads {spread['relative_direction']:.3g}x the fresh "
-                        f"encoder's on {spread['on']}: a constant offset dominates them (a Linear -> LayerNorm "
-                        "downstream, as SAC's trunk, has to learn to remove it)")
+                    normalisation=outputs.normalisation(loader), dataset=str(Path(cfg.data).resolve()),
+                    dataset_fingerprint=data.fingerprint, steps=st.step)
+    outputs.plot_losses(out)
+    fs = _spread(run, data, enc)
+    warnings = warnings + outputs.spread_warnings(fs)
     wall = time.perf_counter() - t0
-    summary = {"method": cfg.method, "encoder": arch, "steps": step, "seconds": round(wall, 2),
+    summary = {"method": cfg.method, "encoder": arch, "steps": st.step, "seconds": round(wall, 2),
                "out": str(out.resolve()), "encoder_path": str((out / "encoder").resolve()),
-               "final": _last_metrics(out), "compute_seconds": round(compute, 2),
+               "final": outputs.last_metrics(out), "compute_seconds": round(compute, 2),
                "data_wait_seconds": round(loader.wait_seconds, 3),  # after the first (warm-up) batch
-               "data_wait_fraction": round(loader.wait_seconds / max(compute, 1e-9), 4) if step else 0.0,
-               "batches_waited_for": round(loader.wait_fraction, 3), "world_size": dist.world,
-               "replicas_in_sync": in_sync, "feature_spread": spread, "warnings": warnings}
+               "data_wait_fraction": round(loader.wait_seconds / max(compute, 1e-9), 4) if st.step else 0.0,
+               "batches_waited_for": round(loader.wait_fraction, 3), "world_size": run.dist.world,
+               "replicas_in_sync": in_sync, "feature_spread": fs, "warnings": warnings}
     write_json_atomic(out / "summary.json", summary)
     return summary
 
@@ -278,68 +360,18 @@ def _check_resume(ck: dict, cfg: PretrainConfig, out: Path, fingerprint: str) ->
 
 def _recorded_occluded(data: str) -> bool:
     """Whether the dataset was recorded under an ``occlusion`` condition (mmds' own metadata)."""
-    from mmds.datasets.layout import read_mmds_json
+    from mmds.datasets.layout import read_mmds_json  # pyarrow: only for a masking method
 
     c = ((read_mmds_json(Path(data)) or {}).get("config") or {})
     return bool(c.get("occlusion")) or "occlusion" in str(c.get("condition") or "").split("+")
 
 
-def _spread(cfg, cache, loader, held, enc, streams, rgb, action_dim, device) -> dict:
+def _spread(run: _Run, data: _Data, enc: torch.nn.Module) -> dict:
     """The exported encoder's feature spread on held-out frames vs a fresh build (same seed)."""
-    from mmds.datasets.loader import BatchLoader
-    from mmds.pretrain import spread
-    from mmds.pretrain.build import build_method
-
-    view = BatchLoader(cache, dataclasses.replace(loader.cfg, pad=0, hflip=0.0, vflip=0.0, color_jitter=0.0,
-                                                  mask_ratio=0.0, kind="obs", device="cpu"),
-                       episodes=held or None)  # none held out: every (training) episode
+    view = BatchLoader(data.cache, dataclasses.replace(data.loader.cfg, pad=0, hflip=0.0, vflip=0.0, color_jitter=0.0,
+                                                       mask_ratio=0.0, kind="obs", device="cpu"),
+                       episodes=data.held or None)  # none held out: every (training) episode
     obs = view.frames(spread.evenly(view.valid))
-    fresh = build_method(cfg, streams, rgb, loader.image_size, action_dim, device)[0].export_encoder()
-    return spread.report(enc, fresh, obs, held)
-
-
-def _tensorboard(out: Path):
-    from torch.utils.tensorboard import SummaryWriter
-
-    return SummaryWriter(log_dir=str(out / "tensorboard"), flush_secs=30)
-
-
-def _normalisation(loader) -> dict:
-    def one(k):
-        if k in loader.depth:
-            return {"kind": "depth", **loader.depth[k]}
-        if k in loader.event_keys:
-            return {"kind": "events", "representation": "voxel", "bins": loader.cfg.event_bins,
-                    "normalisation": "e2vid"}
-        return {"kind": "rgb", "scale": 1 / 255}
-
-    return {k: one(k) for k in loader.streams}
-
-
-def _last_metrics(out: Path) -> dict:
-    p = out / "metrics.jsonl"
-    lines = p.read_text().splitlines() if p.is_file() else []
-    return json.loads(lines[-1]) if lines else {}
-
-
-def _plot_losses(out: Path) -> None:
-    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()] \
-        if (out / "metrics.jsonl").is_file() else []
-    if not rows:
-        return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    keys = [k for k in rows[-1] if k not in ("step", "time")]
-    fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3), squeeze=False)
-    steps = np.array([r["step"] for r in rows])
-    for ax, k in zip(axes[0], keys, strict=True):
-        ax.plot(steps, [r.get(k, np.nan) for r in rows])
-        ax.set_xlabel("step")
-        ax.set_title(k)
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "loss.png", dpi=100)
-    plt.close(fig)
+    fresh = build_method(run.cfg, data.streams, data.rgb, data.loader.image_size, data.action_dim,
+                         run.device)[0].export_encoder()
+    return spread.report(enc, fresh, obs, data.held)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import secrets
 import shutil
 import tempfile
@@ -166,8 +167,6 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
 
 def _init_cause(exc) -> str:
     """The exception an actor's ``__init__`` raised, from Ray's text of it (the last line naming it)."""
-    import re
-
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     for ln in reversed(lines):
         m = re.match(r"(?:[\w.]+\.)?(\w+(?:Error|Exception)): (.+)", ln)

@@ -21,16 +21,41 @@ With ``--backend ray``, OUT must be on a filesystem every node mounts (checked b
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
+import multiprocessing as mp
 import os
 import secrets
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from mmds.cluster import (
+    Throttled,
+    check_address,
+    check_backend,
+    check_fits,
+    connected,
+    counter,
+    drain,
+    require_ray,
+    worker_environment,
+)
+from mmds.datasets.layout import committed_episodes
+from mmds.datasets.writelock import dataset_writer
 from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.fsio import write_bytes_atomic, write_json_atomic
+from mmds.perf import tune_malloc
+from mmds.record.config import RESUME_FIXED
+from mmds.sweep.records import copy_records
 from mmds.sweep.spec import Job, Sweep
+from mmds.versions import versions
+
+# mmds.pretrain, mmds.finetune (torch) and mmds.record (MuJoCo) are imported in the functions that run
+# their jobs: `mmds sweep --help` loads neither, a sweep of datasets no torch, and a Ray task chooses its
+# GPU's EGL device (worker_environment) before MuJoCo loads
 
 #: re-runs of a job whose worker or node was lost (its checkpoints make a re-run a resume)
 RETRIES = 3
@@ -42,14 +67,10 @@ def run_job(job: Job, progress: Callable[[int], None] | None = None) -> dict:
     """Do ``job``; returns its summary (resuming from whatever it left before)."""
     cfg = job.config
     if job.kind == "dataset":
-        import dataclasses
-
-        from mmds.record import collect
+        from mmds.record import collect  # MuJoCo loads here, after a Ray task chose its GPU's EGL device
 
         return collect(dataclasses.replace(cfg, resume=Path(cfg.out).exists()), progress=progress)
     if job.kind == "pretrain":
-        import dataclasses
-
         from mmds.pretrain import pretrain
 
         out = Path(cfg.out)
@@ -91,8 +112,6 @@ def stale(job: Job) -> str:
     old = _made_with(job)
     if old is None:
         return ""
-    from mmds.record.config import RESUME_FIXED
-
     new = job.config.to_dict()
     for k in RESUME_FIXED if job.kind == "dataset" else _FIXED["pretrain"]:
         if k in old and old.get(k) != new.get(k):
@@ -104,8 +123,6 @@ def stale(job: Job) -> str:
 def is_done(job: Job) -> bool:
     cfg = job.config
     if job.kind == "dataset":
-        from mmds.datasets.layout import committed_episodes
-
         return len(committed_episodes(Path(cfg.out))) >= cfg.episodes
     if job.kind == "pretrain":
         return _pretrained(Path(cfg.out)) and (not job.probe or (Path(cfg.out) / "probe.json").is_file())
@@ -127,8 +144,6 @@ def _threads(cpus: float) -> None:
 
 def _local_entry(job: Job, threads: int, queue) -> dict:
     """A spawned process's job (``--parallel N``): progress through the manager queue."""
-    from mmds.perf import tune_malloc
-
     tune_malloc()
     _threads(threads)
     t = time.perf_counter()
@@ -138,8 +153,6 @@ def _local_entry(job: Job, threads: int, queue) -> dict:
 def _ray_entry(job: Job, out: str, token: str, counter: str) -> dict:
     """A Ray task: check that OUT is the driver's, then run the job with its CPUs' threads."""
     import ray
-
-    from mmds.cluster import Throttled, worker_environment
 
     marker = Path(out) / ".mmds" / _TOKEN
     if not (marker.is_file() and marker.read_text() == token):
@@ -170,9 +183,6 @@ class Local:
                 outcomes[job.key] = _outcome(lambda j=job, t=t: {"result": run_job(j, progress),
                                                                  "seconds": time.perf_counter() - t})
             return outcomes
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         ctx = mp.get_context("spawn")
         threads = max(1, (os.cpu_count() or 1) // self.parallel)
         with ctx.Manager() as manager:
@@ -191,8 +201,6 @@ class RayBackend:
     """Ray tasks with each job's CPUs / GPUs; a task lost with its node is re-run (``RETRIES``)."""
 
     def __init__(self, ray, out: Path, sw: Sweep | None = None):
-        from mmds.cluster import check_fits, counter
-
         if sw is not None:  # a job no node can hold would wait forever
             for j in [*sw.datasets, *sw.pretrain]:
                 check_fits(ray, j.cpus, j.gpus, f"{j.kind} {j.name}'s resources")
@@ -200,8 +208,6 @@ class RayBackend:
                 check_fits(ray, cpus, gpus, f"run {name}'s resources")
 
         self.ray, self.out, self.token = ray, out, secrets.token_hex(16)
-        from mmds.fsio import write_bytes_atomic
-
         write_bytes_atomic(out / ".mmds" / _TOKEN, self.token.encode())
         self.counter_name = f"mmds-sweep-{self.token}"
         self.counter = counter(self.counter_name)
@@ -212,8 +218,6 @@ class RayBackend:
             (self.out / ".mmds" / _TOKEN).unlink()
 
     def run(self, jobs: list[Job], progress) -> dict[str, dict]:
-        from mmds.cluster import drain
-
         ray = self.ray
         refs = {self.fn.options(num_cpus=j.cpus, num_gpus=j.gpus, name=j.key)
                 .remote(j, str(self.out), self.token, self.counter_name): j for j in jobs}
@@ -245,18 +249,12 @@ def run_sweep(sw: Sweep, backend: str = "local", ray_address: str = "", parallel
               record: str = "") -> dict:
     """Run every stage of ``sw``; returns (and writes) ``OUT/sweep.json``'s content. ``record``: also copy
     the small record files there (:mod:`mmds.sweep.records`), failed sweeps included."""
-    from mmds.cluster import check_backend
-
     check_backend(backend)
     if parallel < 1:
         raise MmdsError(f"--parallel must be at least 1, got {parallel}")
     if backend == "ray" and parallel > 1:
         raise MmdsError("--parallel is for --backend local: on Ray, each job's resources decide how many run at once")
-    from mmds.datasets.writelock import dataset_writer
-
     if backend == "ray":
-        from mmds.cluster import check_address, connected, require_ray
-
         require_ray()
         check_address(ray_address)
         with connected(ray_address) as ray:  # before anything is written
@@ -293,9 +291,6 @@ def _stage(name: str, jobs: list[Job], runner, record: dict, bars, unit: str) ->
 
 
 def _stages(sw: Sweep, runner, backend: str, bars, record_to: str = "") -> dict:
-    from mmds.fsio import write_json_atomic
-    from mmds.versions import versions
-
     t0 = time.perf_counter()
     jobs: dict = {}
     record = {"format": "mmds-sweep/1", "sweep": sw.resolved, "backend": backend, "command": sys.argv,
@@ -342,8 +337,6 @@ def _stages(sw: Sweep, runner, backend: str, bars, record_to: str = "") -> dict:
     record.update(seconds=round(time.perf_counter() - t0, 1), failed=failed, runs=[str(p) for p in finished])
     write_json_atomic(sw.out / "sweep.json", record)
     if record_to:
-        from mmds.sweep.records import copy_records
-
         copy_records(sw.out, Path(record_to))
     if failed:
         key, err = next(iter(failed.items()))

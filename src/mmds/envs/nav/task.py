@@ -22,7 +22,7 @@ space), ``spl`` = success x shortest / max(path, shortest) (Anderson et al. 2018
 from __future__ import annotations
 
 import collections
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from dm_control.rl import control
@@ -31,62 +31,27 @@ from dm_env import specs
 
 from mmds.envs.nav.layout import CLEARANCE, ROBOT_RADIUS, Geodesic, Layout, clearance_cost, generate, layout_seeds
 from mmds.envs.nav.model import NavPhysics, apply_layout, load_physics
-from mmds.errors import MmdsError, choose
+from mmds.envs.nav.options import ACTIONS, COLLISIONS, DISCRETE, NavOptions
 
-ACTIONS = ("continuous", "discrete")
-COLLISIONS = ("terminate", "count")
+__all__ = ["ACTIONS", "COLLISIONS", "DISCRETE", "EXPERT_MARGIN", "NavOptions", "PointGoal", "load"]
+
 EXPERT_MARGIN = 0.35  # m of clearance the expert's plan prefers
-#: discrete mode (A2C / RoboTHOR): forward 0.25 m, turn left 30 deg, turn right 30 deg per step
-DISCRETE = ((0.25, 0.0), (0.0, np.deg2rad(30.0)), (0.0, -np.deg2rad(30.0)))
 
 
-@dataclass(frozen=True)
-class NavOptions:
-    """Task options (``make_env("nav:pointgoal", layouts="test", collision="count", ...)``)."""
+@dataclass
+class Tally:
+    """What the current episode has done so far (a new one at every ``initialize_episode``)."""
 
-    layouts: str = "train"  # train | test | one layout's seed
-    actions: str = "continuous"  # continuous (v, omega) | discrete (forward / left / right)
-    collision: str = "terminate"  # terminate | count
-    arena: str = "14x8"  # width x depth in metres (Depth Matters Table 2)
-    obstacles: int = 10
-    interior: bool = True  # partition walls / corridors; False: one empty room (with its obstacles)
-    min_goal_distance: float = 6.0  # m, geodesic (Table 2)
-    goal_radius: float = 0.5  # xi (m)
-    max_steps: int = 300  # agent steps (Table 2)
-    v_max: float = 1.0  # m/s (Table 1)
-    w_max: float = 2.0  # rad/s
-    eta_h: float = 10.0
-    eta_a: float = 0.5
-    action_weight: float = 0.1  # lambda_a
-    success_reward: float = 100.0
-    collision_penalty: float = 100.0
-
-    @property
-    def size(self) -> tuple[float, float]:
-        try:
-            w, d = (float(v) for v in str(self.arena).lower().split("x"))
-        except ValueError:
-            raise MmdsError(f"arena={self.arena!r}: give WIDTHxDEPTH in metres, e.g. 14x8") from None
-        return w, d
-
-    @property
-    def control_timestep(self) -> float:
-        """Seconds per agent step: 0.1 s continuous; a discrete stride takes 0.3 s (0.83 m/s or 100 deg/s,
-        inside v_max and w_max)."""
-        return 0.1 if self.actions == "continuous" else 0.3
-
-    def check(self) -> NavOptions:
-        if self.actions not in ACTIONS:
-            raise choose("actions", self.actions, ACTIONS)
-        if self.collision not in COLLISIONS:
-            raise choose("collision", self.collision, COLLISIONS)
-        layout_seeds(self.layouts)
-        self.size  # noqa: B018 - parses the arena
-        if not 1 <= int(self.max_steps) <= 100_000:
-            raise MmdsError(f"max_steps={self.max_steps}: choose 1 to 100000")
-        if self.goal_radius <= 0 or self.v_max <= 0 or self.w_max <= 0 or self.min_goal_distance < 0:
-            raise MmdsError("goal_radius, v_max and w_max must be > 0 and min_goal_distance >= 0")
-        return self
+    prev_d: float  # m from the robot to the goal after the previous step
+    path_length: float = 0.0  # m driven
+    collisions: int = 0  # contacts begun
+    steps: int = 0  # agent steps
+    touching: bool = False  # the robot touches a wall or obstacle now
+    collided: bool = False  # this step began a contact
+    succeeded: bool = False  # within goal_radius of the goal
+    reward: float = 0.0  # this step's r_t (Eq. 2)
+    terms: dict[str, float] = field(default_factory=dict)  # this step's r_h, r_a, r_g, r_c
+    pose_before: tuple[float, float, float] = (0.0, 0.0, 0.0)  # (x m, y m, yaw rad) before this step
 
 
 class PointGoal(base.Task):
@@ -131,11 +96,20 @@ class PointGoal(base.Task):
         physics.command = np.zeros(2)
         physics.forward()
         self.shortest = float(self.geodesic.distance[start])
-        self.path_length, self.collisions, self.steps = 0.0, 0, 0
-        self._touching = False
-        self.collided = self.succeeded = False
-        self._prev_d = self.distance(physics)
-        self._reward = 0.0
+        self.tally = Tally(prev_d=self.distance(physics))
+
+    # the episode's tally under the names the environment and the metrics read
+    @property
+    def collided(self) -> bool:
+        return self.tally.collided
+
+    @property
+    def succeeded(self) -> bool:
+        return self.tally.succeeded
+
+    @property
+    def terms(self) -> dict[str, float]:
+        return self.tally.terms
 
     def expert_geodesic(self) -> Geodesic:
         """The expert's plan: shortest paths weighted to keep ``EXPERT_MARGIN`` of clearance where the
@@ -166,29 +140,29 @@ class PointGoal(base.Task):
         o = self.opts
         a = np.asarray(action, np.float64).reshape(2)
         physics.command = np.array([np.clip(a[0], 0.0, o.v_max), np.clip(a[1], -o.w_max, o.w_max)])
-        self._pose_before = physics.robot_pose()
+        self.tally.pose_before = physics.robot_pose()
 
     def after_step(self, physics: NavPhysics) -> None:
-        o = self.opts
-        x0, y0, _ = self._pose_before
+        o, t = self.opts, self.tally
+        x0, y0, _ = t.pose_before
         x, y, _ = physics.robot_pose()
-        self.path_length += float(np.hypot(x - x0, y - y0))
+        t.path_length += float(np.hypot(x - x0, y - y0))
         touching = physics.robot_contacts() > 0
-        new_collision = touching and not self._touching
-        self._touching = touching
-        self.collisions += int(new_collision)
-        self.collided = new_collision
+        new_collision = touching and not t.touching
+        t.touching = touching
+        t.collisions += int(new_collision)
+        t.collided = new_collision
         d = self.distance(physics)
-        self.succeeded = d <= o.goal_radius
+        t.succeeded = d <= o.goal_radius
         v, w = physics.command
-        r_h = o.eta_h * (self._prev_d - d)  # Eq. 3
+        r_h = o.eta_h * (t.prev_d - d)  # Eq. 3
         r_a = o.action_weight * (v - o.eta_a * abs(w))  # Eq. 4 (x lambda_a)
-        r_g = o.success_reward if self.succeeded else 0.0  # Eq. 5
+        r_g = o.success_reward if t.succeeded else 0.0  # Eq. 5
         r_c = -o.collision_penalty if new_collision else 0.0  # Eq. 6
-        self._reward = r_h + r_a + r_g + r_c  # Eq. 2
-        self.terms = {"r_h": r_h, "r_a": r_a, "r_g": r_g, "r_c": r_c}
-        self._prev_d = d
-        self.steps += 1
+        t.reward = r_h + r_a + r_g + r_c  # Eq. 2
+        t.terms = {"r_h": r_h, "r_a": r_a, "r_g": r_g, "r_c": r_c}
+        t.prev_d = d
+        t.steps += 1
 
     def get_observation(self, physics: NavPhysics):
         obs = collections.OrderedDict()
@@ -197,7 +171,7 @@ class PointGoal(base.Task):
         return obs
 
     def get_reward(self, physics) -> float:
-        return float(self._reward)
+        return float(self.tally.reward)
 
     def get_termination(self, physics):
         if self.succeeded or (self.collided and self.opts.collision == "terminate"):
@@ -205,9 +179,11 @@ class PointGoal(base.Task):
         return None
 
     def metrics(self) -> dict:
-        spl = float(self.succeeded) * self.shortest / max(self.path_length, self.shortest, 1e-9)
-        return {"success": bool(self.succeeded), "collisions": int(self.collisions),
-                "path_length": float(self.path_length), "shortest_path": float(self.shortest), "spl": spl,
+        """success (bool), collisions (count), path_length (m), shortest_path (m), spl (0-1), layout (seed)."""
+        t = self.tally
+        spl = float(t.succeeded) * self.shortest / max(t.path_length, self.shortest, 1e-9)
+        return {"success": bool(t.succeeded), "collisions": int(t.collisions),
+                "path_length": float(t.path_length), "shortest_path": float(self.shortest), "spl": spl,
                 "layout": int(self.layout.seed) if self.layout else -1}
 
 
