@@ -41,7 +41,8 @@ def _reset_if_done(env, ts_last: bool):
 
 
 def baseline_loop(profile: str | None):
-    from mmds.envs.nav.task import NavOptions, load
+    from mmds.envs.nav.options import NavOptions
+    from mmds.envs.nav.task import load
 
     env = load(NavOptions(), seed=0)
     physics = env.physics

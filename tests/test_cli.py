@@ -69,7 +69,7 @@ def test_demo_records_every_stream(tmp_path):
     (["--modalities", "rgb,lidar"], "error: unknown modality 'lidar'"),
     (["--size", "0"], "error: --size: expected N or WxH pixels"),
     (["--episodes", "0"], "error: --episodes must be at least 1, got 0"),
-    (["--pretrain-steps", "0"], "error: --pretrain-steps, --eval-frames, --eval-episodes and --seeds must be"),
+    (["--pretrain-steps", "0"], "error: --pretrain-steps must be at least 1, got 0"),
 ])
 def test_demo_bad_options_are_one_line_and_write_nothing(tmp_path, args, message):
     out = tmp_path / "demo"

@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from mmds.datasets.episode_writer import FastEpisodeDataset, _video_stats
+from mmds.datasets.episode_writer import FastEpisodeDataset, video_stats
 from mmds.datasets.features import to_frame
 from mmds.datasets.lerobot_io import EpisodeDataset, open_dataset
 from mmds.datasets.mcap_writer import EpisodeMcapWriter, joint_layout, typestore
@@ -120,7 +120,7 @@ def test_fast_dataset_reads_back_with_plain_lerobot(both, episode):
 def test_video_stats_are_exact():
     rng = np.random.default_rng(1)
     frames = [rng.integers(0, 256, (9, 7, 3), dtype=np.uint8) for _ in range(5)]
-    s = _video_stats(frames, depth=False)
+    s = video_stats(frames, depth=False)
     x = np.stack(frames).reshape(-1, 3).astype(float)
     assert s["count"].tolist() == [5 * 9 * 7] and s["mean"].shape == (3, 1, 1)
     np.testing.assert_allclose(s["mean"].ravel() * 255, x.mean(0))
@@ -129,7 +129,7 @@ def test_video_stats_are_exact():
     for q in (1, 10, 50, 90, 99):
         np.testing.assert_allclose(s[f"q{q:02d}"].ravel() * 255, np.quantile(x, q / 100, axis=0), err_msg=str(q))
     d = [rng.random((4, 4, 1), dtype=np.float32) * 3 for _ in range(3)]
-    sd = _video_stats(d, depth=True)  # metres, not divided by 255
+    sd = video_stats(d, depth=True)  # metres, not divided by 255
     np.testing.assert_allclose(sd["q50"].ravel(), np.quantile(np.stack(d).astype(float), 0.5))
 
 

@@ -343,14 +343,14 @@ def test_eval_errors_are_one_line(tmp_path, exported):
         (dict(eval_conditions=("normal", "moonlight")), "moonlight"),
         (dict(env="dmc:cartpole-fly"), "cartpole-fly"),
         (dict(encoder=str(exported), modalities=("rgb",)), "does not match the encoder's streams"),
-        (dict(options={"bogus": 1}), "unknown sac option"),
+        (dict(options={"bogus": 1}), "--option: unknown option 'bogus' for sac"),
     ]
     for kw, msg in cases:
         with pytest.raises(MmdsError, match=msg):
             evaluate(EvalConfig(**({"out": str(tmp_path / "x")} | kw)))
         assert not (tmp_path / "x").exists(), kw
     r = mmds_cli("eval", "--frames", "lots", "--out", str(tmp_path / "x"))
-    assert r.returncode == 2 and "--frames 'lots'" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "--frames: expected a frame count" in r.stderr and "Traceback" not in r.stderr
     r = mmds_cli("eval", "--encoder", str(exported), "--modalities", "rgb", "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert not (tmp_path / "x").exists()

@@ -136,5 +136,5 @@ def test_bad_event_parameters_are_clear():
         event_config("nope")
     with pytest.raises(MmdsError, match="pos_threshold must be > 0"):
         event_config("ideal", pos_threshold=0.0)
-    with pytest.raises(MmdsError, match="unknown event parameter 'treshold'"):
+    with pytest.raises(MmdsError, match="events: unknown option 'treshold' for the event simulator"):
         event_config({"treshold": 0.2})

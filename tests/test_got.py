@@ -181,7 +181,7 @@ def test_got_sac_and_discrete_ppo_on_nav_end_to_end(tmp_path):
 
 
 def test_pretraining_methods_train_got_on_a_nav_dataset(tmp_path):
-    from mmds.pretrain.trainer import PretrainConfig, pretrain
+    from mmds.pretrain import PretrainConfig, pretrain
     from mmds.record import CollectConfig, collect
 
     data = tmp_path / "nav"

@@ -34,7 +34,7 @@ def test_cache_equals_what_lerobot_reads(data):
     loader = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0))
     for i in (0, 13, 29):
         item = ds[i]
-        obs, _ = loader._images(np.array([i]), loader._draw_augmentation(1))
+        obs, _ = loader.images(np.array([i]), loader.draw_augmentation(1))
         np.testing.assert_allclose(obs[RGB][0].numpy(), item[RGB].numpy(), atol=1e-6)
         depth_m = obs[DEPTH][0].numpy() * loader.depth[DEPTH]["clip"]
         want = np.clip(item[DEPTH].numpy(), 0, loader.depth[DEPTH]["clip"])
@@ -80,15 +80,15 @@ def test_loader_stacks_transitions_and_aligned_augmentation(data):
     # o_t+1 is o_t shifted by one frame
     torch.testing.assert_close(b["next_obs"][RGB][:, :6], b["obs"][RGB][:, 3:])
     # frames before an episode's start repeat its first frame
-    obs, _ = plain._images(np.array([10]), plain._draw_augmentation(1))
+    obs, _ = plain.images(np.array([10]), plain.draw_augmentation(1))
     torch.testing.assert_close(obs[RGB][0, 0:3], obs[RGB][0, 6:9])
     assert b["obs"][RGB].min() >= 0 and b["obs"][RGB].max() <= 1 and b["obs"][DEPTH].max() <= 1
     # the same shift and flip for RGB and depth of a sample
     aug_loader = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=4, hflip=1.0, batch_size=8))
     idx = np.arange(8)
-    aug = aug_loader._draw_augmentation(8)
-    shifted, _ = aug_loader._images(idx, aug)
-    ref, _ = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0))._images(
+    aug = aug_loader.draw_augmentation(8)
+    shifted, _ = aug_loader.images(idx, aug)
+    ref, _ = BatchLoader(cache, LoaderConfig(frame_stack=1, kind="obs", pad=0)).images(
         idx, {"dx": None, "dy": None, "hflip": np.zeros(8, bool), "vflip": np.zeros(8, bool), "mask": None})
     for key in (RGB, DEPTH):
         for i in range(8):
@@ -174,7 +174,7 @@ def test_pretrain_outputs_and_exact_resume(data, tmp_path):
     (tmp_path / "d" / "notes.txt").write_text("x")
     with pytest.raises(MmdsError, match="holds no checkpoint.pt"):
         pretrain(PretrainConfig(out=str(tmp_path / "d"), steps=6, resume=True, **kw))
-    with pytest.raises(MmdsError, match="unknown a2c option"):
+    with pytest.raises(MmdsError, match="--option: unknown option '.*' for a2c"):
         pretrain(PretrainConfig(out=str(tmp_path / "c"), steps=1, **dict(kw, options={"bogus": 1})))
 
 
@@ -416,7 +416,7 @@ def test_event_streams_become_voxel_grids_from_the_sidecar(tmp_path):
         nz = want != 0
         assert nz.any()
         want = np.where(nz, (want - want[nz].mean()) / want[nz].std(), 0)  # E2VID normalisation
-        got = loader._event_grids(EV, np.array([g]))[0]
+        got = loader.event_grids(EV, np.array([g]))[0]
         np.testing.assert_allclose(got, want, atol=1e-5)
     b = loader.sample()
     assert b["obs"][EV].shape == (256, 4, 64, 64) and torch.isfinite(b["obs"][EV]).all()

@@ -79,8 +79,8 @@ def test_registry_lists_our_methods_in_order_and_derives_the_rest():
     text = registry.help_text()
     assert "\n" not in text and all(f"{name} (" in text for name in OURS)
     for e in registry.entries():  # what the CLI reads from the sources is what the modules register
-        assert registry._declared(e.module.rpartition(".")[2]) is not None
-        assert (e.name, e.aux, e.help) in registry._declared(e.module.rpartition(".")[2])
+        assert registry.declared(e.module.rpartition(".")[2]) is not None
+        assert (e.name, e.aux, e.help) in registry.declared(e.module.rpartition(".")[2])
     got = {e.name: (e.auto_encoder, e.encoders) for e in registry.entries()}
     assert got["a2c"] == ("sagan", ("conv4", "sagan")) and got["ddm"] == ("ddm", ("ddm", "conv4", "sagan"))
     assert got["curl"] == ("conv4", ("conv4", "sagan", "got")) and got["random"][1] == ("conv4", "sagan", "got")
@@ -94,7 +94,7 @@ def test_the_cli_help_lists_the_methods_without_loading_torch():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     method, aux = r.stdout.splitlines()
-    assert method == registry.help_text() and "SAC: a2c, dmr, ddm, curl, ae, deepmdp. With" in aux
+    assert method == registry.help_text() and "SAC (a2c, dmr, ddm, curl, ae, deepmdp). With" in aux
 
 
 def test_unknown_method_and_a_second_registration_are_refused(toy, data, tmp_path):

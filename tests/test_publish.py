@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from mmds.datasets.publish import MANIFEST, build_manifest, publish, pull
+from mmds.datasets.manifest import MANIFEST, build_manifest
+from mmds.datasets.publish import publish, pull
 from mmds.datasets.validate import validate
 from mmds.errors import MmdsError
 from mmds.record import CollectConfig, collect

@@ -154,13 +154,13 @@ def test_unreachable_cluster_and_bad_ray_options_are_one_line(tmp_path):
 
 
 def test_a_worker_that_cannot_start_is_named_by_its_own_error():
-    from mmds.record.ray_actors import _init_cause
+    from mmds.record.ray_actors import init_cause
 
     text = ("The actor died because of an error raised in its creation task, ray::Recorder.__init__()\n"
             "  File \"x.py\", line 3, in __init__\n    raise MmdsRuntimeError(...)\n"
             "mmds.errors.MmdsRuntimeError: --ray-staging shared: /data is not visible on this node (n2)")
-    assert _init_cause(text) == "--ray-staging shared: /data is not visible on this node (n2)"
-    assert _init_cause("...\nRuntimeError: Cannot initialize a headless EGL display.") == \
+    assert init_cause(text) == "--ray-staging shared: /data is not visible on this node (n2)"
+    assert init_cause("...\nRuntimeError: Cannot initialize a headless EGL display.") == \
         "RuntimeError: Cannot initialize a headless EGL display."
 
 

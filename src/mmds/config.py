@@ -9,7 +9,7 @@ kinds and ``check()``, and every source builds it through the same constructor.
         size: int | tuple[int, int] | None = opt(None, "Image size: N or WxH pixels.", kind=SIZE)
         def check(self) -> CollectConfig: ...
 
-    from_dict(CollectConfig, {"episodes": "20", "size": "160x128"}, where="--config c.yaml")
+    from_dict(CollectConfig, {"episodes": "20", "size": "160x128"}, "--config c.yaml")
     @command(CollectConfig) def collect(cfg, ...): ...   # mmds.cli.options: Typer options from the fields
 
 The command line (:func:`mmds.cli.options.command`), ``--config`` files, sweep files and ``--resume`` all end in
@@ -32,14 +32,16 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import json
 import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-from mmds.errors import MmdsError
-from mmds.kinds import BOOL, CSV, FLOAT, INT, KV, MAX_ITEMS, PLAIN, SIZE, STR, Bad, Kind
+from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.kinds import BOOL, CSV, FLOAT, FLOATS, INT, INTS, KV, MAX_ITEMS, PLAIN, SIZE, STR, Bad, Kind
 
 
 @dataclass(frozen=True)
@@ -103,8 +105,10 @@ def _kind_of(tp) -> tuple[Kind | None, bool, type | None, bool]:
     simple = {int: INT, float: FLOAT, str: STR, bool: BOOL, dict: KV}
     if tp in simple:
         return simple[tp], optional, None, False
-    if origin is tuple:
-        return CSV, optional, None, False
+    if origin is tuple:  # tuple[str, ...] a comma list; tuples of numbers read as numbers
+        items = {a for a in typing.get_args(tp) if a is not Ellipsis}
+        kind = FLOATS if items and items <= {float, int} and float in items else INTS if items == {int} else CSV
+        return kind, optional, None, False
     if origin is dict:
         return KV, optional, None, False
     return PLAIN, optional, None, False
@@ -160,7 +164,7 @@ def _show(value: Any) -> str:
     return text if len(text) <= 80 else text[:79] + "…"
 
 
-def parse_values(cls: type, data: Any, where: str = "", owned: tuple[str, ...] = ()) -> dict:
+def parse_values(cls: type, data: Any, where: str = "", owned: tuple[str, ...] = (), label: str = "") -> dict:
     """The typed keyword arguments of ``cls`` in ``data`` (keys with ``-`` or ``_``; ``owned``: keys
     the caller sets itself, refused here)."""
     at = f"{where}: " if where else ""
@@ -176,19 +180,19 @@ def parse_values(cls: type, data: Any, where: str = "", owned: tuple[str, ...] =
         name = s.name if s is not None else name
         if s is None:
             known = ", ".join(sorted(s.opt.key or s.name for s in mine))
-            raise MmdsError(f"{at}unknown option {_show(key)} for {_label(cls)}: choose from {known}")
+            raise MmdsError(f"{at}unknown option {_show(key)} for {label or _label(cls)}: choose from {known}")
         if name in out:
             raise MmdsError(f"{at}option {name} is given twice")
         out[name] = parse_value(s, value, str(key), where)
     return out
 
 
-def from_dict(cls: type, data: Any, where: str = "", *, owned: tuple[str, ...] = (), check: bool = True,
-              **fixed) -> Any:
+def from_dict(cls: type, data: Any, where: str = "", /, *, owned: tuple[str, ...] = (), check: bool = True,
+              label: str = "", **fixed) -> Any:
     """``cls`` built from ``data`` (every key known, every value of its kind), plus ``fixed`` values
     the caller sets itself; then its ``check()`` (errors prefixed with ``where``) unless ``check`` is
     False."""
-    kw = parse_values(cls, data, where, owned) | fixed
+    kw = parse_values(cls, data, where, owned, label) | fixed
     missing = [s.name for s in specs(cls) if s.required and s.name not in kw]
     if missing:
         raise MmdsError(f"{where + ': ' if where else ''}{missing[0]} is required")
@@ -230,3 +234,18 @@ def to_dict(cfg: Any) -> dict:
         return v
 
     return plain(cfg)
+
+
+def read_saved(cls: type, path: Path, key: str = "config") -> Any:
+    """The ``key`` entry of the JSON file ``path`` that mmds wrote (a run's ``config.json``, a
+    collection's ``collect.json``) read back as ``cls``: a damaged or hand-edited file is one
+    :class:`~mmds.errors.MmdsRuntimeError` line naming the field."""
+    try:
+        data = json.loads(Path(path).read_bytes())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise MmdsRuntimeError(f"{path}: not readable JSON ({type(exc).__name__}): it was damaged; start a new "
+                               "--out") from None
+    try:
+        return from_dict(cls, data.get(key) if isinstance(data, dict) else None, f"{path}: {key}", check=False)
+    except MmdsError as exc:
+        raise MmdsRuntimeError(f"{exc}: it was damaged or written by hand; start a new --out") from None

@@ -25,11 +25,11 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmds.datasets.view import view
-from mmds.envs import make_env
+from mmds.config import check_fields, opt
 from mmds.errors import MmdsError
 from mmds.fsio import write_json_atomic
-from mmds.record import collect
+from mmds.kinds import CSV, FRAMES, SIZE
+from mmds.record.config import CollectConfig
 from mmds.versions import versions
 
 
@@ -47,6 +47,47 @@ class PipelineBudget:
     held_out: str = "midnight"
 
 
+@dataclass
+class DemoConfig:
+    """Options of ``mmds demo``: the recording (a few of ``mmds collect``'s) and the training budgets."""
+
+    LABEL = "`mmds demo`"
+
+    out: str = opt("runs/demo", "Output folder (an earlier demo there is replaced).")
+    env: str = opt("dmc:cartpole-swingup", "Task id, dmc:<domain>-<task>.")
+    modalities: tuple[str, ...] = opt(("rgb", "depth", "segmentation", "events", "state"),
+                                      "Comma-separated: rgb,depth,segmentation,events,state.", kind=CSV)
+    cameras: tuple[str, ...] = opt(("fixed",), "Comma-separated camera names or ids.", kind=CSV)
+    size: int | tuple[int, int] = opt(84, "Image size: N or WxH pixels.", kind=SIZE)
+    episodes: int = opt(4, "Episodes to record (the last is held out of pretraining).", bounds=(1, 1000))
+    max_steps: int = opt(50, "Recorded frames per episode.", bounds=(1, 100_000))
+    condition: str = opt("normal", "normal, midnight, dazzling, noisy, occlusion (or a+b).")
+    seed: int = opt(0, "Seed of the task, sensors and policy.")
+    profile: str = opt("fast", "Visual profile: fast or standard.")
+    events: str = opt("carla-default", "Event-simulator preset.")
+    pretrain_steps: int = opt(200, "a2c pretraining steps.", bounds=(1, None))
+    encoder: str = opt("auto", "a2c's encoder: auto (sagan, A2C Table 2; needs --size 64 or more) or conv4.")
+    eval_frames: int = opt(2000, "SAC frames per seed and encoder.", kind=FRAMES, bounds=(1, None))
+    seeds: int = opt(2, "Evaluation seeds.", bounds=(1, 100))
+    eval_episodes: int = opt(2, "Episodes per evaluation.", bounds=(1, 1000))
+    record_only: bool = opt(False, "Only collect and view (no training).")
+
+    def check(self) -> DemoConfig:
+        check_fields(self)
+        return self
+
+    def recording(self) -> CollectConfig:
+        """The ``mmds collect`` options of the recording stage (its ``out``: the demo folder)."""
+        return CollectConfig(out=self.out, env=self.env, modalities=self.modalities, cameras=self.cameras,
+                             size=self.size, episodes=self.episodes, max_steps=self.max_steps,
+                             condition=self.condition, seed=self.seed, profile=self.profile, events=self.events)
+
+    def budget(self) -> PipelineBudget:
+        return PipelineBudget(train=not self.record_only, pretrain_steps=self.pretrain_steps,
+                              eval_frames=self.eval_frames, seeds=self.seeds, eval_episodes=self.eval_episodes,
+                              encoder=self.encoder)
+
+
 def _no_bar(label: str, total: int, unit: str):
     return nullcontext(None)
 
@@ -56,6 +97,10 @@ def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_
     is the demo folder; the dataset goes to ``out/dataset``), view episode 0, then (``budget.train``)
     pretrain, evaluate and report; returns the summary. ``bars(label, total, unit)`` gives a
     context manager yielding a progress callback for each training stage."""
+    from mmds.datasets.view import view  # MuJoCo, PyAV: only when the demo runs (the CLI imports DemoConfig)
+    from mmds.envs import make_env
+    from mmds.record import collect
+
     out = Path(cfg.out)
     ccfg = dataclasses.replace(cfg, out=str(out / "dataset"), format=("lerobot", "mcap"), resume=False).check()
     make_env(cfg.env, modalities=cfg.modalities, cameras=cfg.cameras, size=cfg.size, condition=cfg.condition,
@@ -81,6 +126,7 @@ def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_
 
 def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars) -> dict:
     """pretrain a2c -> eval (a2c frozen, scratch) -> report."""
+    from mmds.envs import make_env
     from mmds.finetune import EvalConfig, evaluate
     from mmds.finetune.report import report
     from mmds.pretrain import PretrainConfig, pretrain

@@ -33,13 +33,21 @@ class Kind:
     repeat: bool = False  # a repeatable command-line option (list of strings)
 
 
-def _int(v):
+def _whole(v) -> int | None:
+    """An int, or a float with no fraction, as an int (not a bool); None for anything else."""
     if isinstance(v, bool):
         raise Bad
     if isinstance(v, int):
         return v
     if isinstance(v, float) and v.is_integer():
         return int(v)
+    return None
+
+
+def _int(v):
+    n = _whole(v)
+    if n is not None:
+        return n
     if isinstance(v, str) and v.strip().lstrip("+-").isdigit() and len(v) < 40:
         return int(v)
     raise Bad
@@ -80,12 +88,9 @@ def _bool(v):
 
 def _frames(v):
     """``100k`` / ``1.5M`` / ``20000`` / 20000 -> 20000 frames."""
-    if isinstance(v, bool):
-        raise Bad
-    if isinstance(v, int):
-        return v
-    if isinstance(v, float) and v.is_integer():
-        return int(v)
+    n = _whole(v)
+    if n is not None:
+        return n
     if not isinstance(v, str) or len(v) > 40:
         raise Bad
     s = v.strip().lower().replace("_", "")
@@ -143,6 +148,22 @@ def _csv(v):
     if len(items) > MAX_ITEMS:
         raise Bad
     return tuple(_str(x) for x in items)
+
+
+def _floats(v):
+    """``0.2,1.0`` or [0.2, 1.0] -> (0.2, 1.0)."""
+    items = v.split(",") if isinstance(v, str) else v
+    if not isinstance(items, list | tuple) or len(items) > MAX_ITEMS:
+        raise Bad
+    return tuple(_float(x.strip() if isinstance(x, str) else x) for x in items)
+
+
+def _ints(v):
+    """``1,2`` or [1, 2] -> (1, 2)."""
+    items = v.split(",") if isinstance(v, str) else v
+    if not isinstance(items, list | tuple) or len(items) > MAX_ITEMS:
+        raise Bad
+    return tuple(_int(x.strip() if isinstance(x, str) else x) for x in items)
 
 
 def _scalar_text(x) -> str:
@@ -218,5 +239,7 @@ FRAMES = Kind("frames", "a frame count such as 100k, 500000 or 1M", "FRAMES", _f
 SIZE = Kind("size", "N or WxH pixels, e.g. 84 or 160x128", "N|WxH", _size, _show_size)
 SIZE_HW = Kind("size", "N or WxH pixels, e.g. 84 or 160x128", "N|WxH", _size_hw, _show_size)
 CSV = Kind("csv", "a comma-separated list (or a list)", "A,B", _csv, lambda v: ",".join(v))
+FLOATS = Kind("floats", "comma-separated numbers (or a list)", "X,Y", _floats, lambda v: ",".join(map(str, v)))
+INTS = Kind("ints", "comma-separated whole numbers (or a list)", "N,M", _ints, lambda v: ",".join(map(str, v)))
 KV = Kind("kv", "key=value options (or a mapping)", "KEY=VALUE", _kv, _show_kv, repeat=True)
 PLAIN = Kind("plain", "a JSON-like value", "JSON", _plain)

@@ -128,6 +128,7 @@ def view(
 def envs() -> None:
     """List the tasks, conditions, event presets and visual profiles."""
     from mmds.envs import CONDITIONS, dmc_tasks
+    from mmds.envs.families import registered_families
     from mmds.envs.renderer import PROFILES
     from mmds.sensors import EVENT_PRESETS
 
@@ -138,8 +139,9 @@ def envs() -> None:
 
     for t in dmc_tasks():
         table.add_row(t, str(default_action_repeat(parse_env_id(t)[0])))
-    table.add_row("nav:pointgoal", "1 (0.1 s steps; --env-option layouts=train|test, collision=terminate|count, "
-                  "actions=continuous|discrete)")
+    for fam in registered_families().values():  # every other family: how its ids are written
+        if fam.prefix != "dmc":
+            table.add_row(fam.usage, fam.note)
     out.print(table)
     out.print("conditions:    " + ", ".join(CONDITIONS) + "  (combine with '+'; nav also layouts=train|test|SEED)")
     out.print("event presets: " + ", ".join(EVENT_PRESETS))

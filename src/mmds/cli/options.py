@@ -15,6 +15,7 @@ from typer._click.core import ParameterSource  # Typer's own click
 from typer._click.globals import get_current_context
 
 from mmds.config import Spec, from_dict, parse_value, parse_values, specs
+from mmds.errors import MmdsError
 from mmds.kinds import BOOL, CSV
 from mmds.userfiles import read_config_file
 
@@ -24,8 +25,8 @@ def _parameter(s: Spec) -> inspect.Parameter:
     so its errors are the same as a file's), a flag for true / false, repeatable for key=value."""
     o = s.opt
     shown = "" if s.required or s.default in (None, (), {}, "") else s.kind.show(s.default)
-    if o.argument and s.kind is CSV:  # positional values, one or more
-        ann, default = list[str], ... if s.required else None
+    if o.argument:  # positional, or from the --config file: build_from_cli says when it is in neither
+        ann, default = (list[str] if s.kind is CSV else str), None
     elif s.kind is BOOL:
         ann, default = bool, bool(s.default) if not s.required else False
     elif s.kind.repeat:
@@ -34,7 +35,7 @@ def _parameter(s: Spec) -> inspect.Parameter:
         ann, default = str, (shown or None) if not s.required else ...
     help_text = o.help
     if o.argument:
-        param = typer.Argument(help=help_text, show_default=shown or False, metavar=s.name.upper())
+        param = typer.Argument(help=help_text, show_default=False, metavar=s.name.upper())
     else:
         names = (o.flag or s.flag,)
         if s.kind is BOOL and default:  # a flag that is on unless turned off
@@ -92,4 +93,7 @@ def build_from_cli(cls: type, values: dict, config_file: str = "") -> Any:
         kw = parse_values(cls, read_config_file(config_file), f"--config {config_file}")
     for name, value in given.items():
         kw[name] = parse_value(by_name[name], value, by_name[name].flag, "")
+    for s in specs(cls):
+        if s.opt.argument and s.opt.cli and s.name not in kw:
+            raise MmdsError(f"give {s.name.upper()} on the command line (or `{s.name}:` in --config): see --help")
     return from_dict(cls, {}, check=False, **kw)

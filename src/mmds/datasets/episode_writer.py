@@ -164,7 +164,7 @@ class FastEpisodeDataset:
         ep_meta = {"data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": 0, "dataset_to_index": n}
         for key in self.video_keys:
             self.videos[key].finish()
-            ep_stats[key] = _video_stats(self.stats_frames[key], depth=key in self.depth_keys)
+            ep_stats[key] = video_stats(self.stats_frames[key], depth=key in self.depth_keys)
             ep_meta.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
                             f"videos/{key}/from_timestamp": 0.0,
                             f"videos/{key}/to_timestamp": get_video_duration_in_s(self.root / _video_file(key))})
@@ -210,7 +210,7 @@ def _arrow_table(columns: dict[str, np.ndarray], features: dict):
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
-def _video_stats(frames: list[np.ndarray], depth: bool) -> dict:
+def video_stats(frames: list[np.ndarray], depth: bool) -> dict:
     """Per-channel stats of every frame, as lerobot's streaming encoder defines them (``count`` =
     pixels, RGB divided by 255, shapes (C, 1, 1)), with exact quantiles (numpy's linear
     interpolation) where it estimates them from histograms. 8-bit frames go through a 256-bin

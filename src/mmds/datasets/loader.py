@@ -122,11 +122,11 @@ class BatchLoader:
         """One batch, prepared in the calling thread."""
         cfg = self.cfg
         idx = np.sort(self.rng.choice(self.valid, size=cfg.batch_size, replace=len(self.valid) < cfg.batch_size))
-        aug = self._draw_augmentation(cfg.batch_size)
+        aug = self.draw_augmentation(cfg.batch_size)
         # every random draw of this batch is done: this state is the data position after it
         batch = {"rng_state": self.rng.bit_generator.state, "index": torch.from_numpy(idx)}
         nxt = cfg.kind == "transition"
-        batch["obs"], batch_next = self._images(idx, aug, with_next=nxt)
+        batch["obs"], batch_next = self.images(idx, aug, with_next=nxt)
         if nxt:
             batch["next_obs"] = batch_next
         a = self.cache.arrays
@@ -139,7 +139,7 @@ class BatchLoader:
             batch[names[k]] = torch.from_numpy(v.astype(np.float32) if v.dtype != np.int64 else v)
         return batch
 
-    def _images(self, idx: np.ndarray, aug: dict, with_next: bool = False):
+    def images(self, idx: np.ndarray, aug: dict, with_next: bool = False):
         """({key: (B, S*C, H, W)} at t, and at t+1 if ``with_next``). The S + 1 frames t-S+1..t+1 are
         gathered once; o_t and o_t+1 are two windows of them with the same augmentation."""
         S = self.cfg.frame_stack
@@ -151,7 +151,7 @@ class BatchLoader:
         masks = self._masks(aug, W_)
         for j, key in enumerate(self.streams):
             if key in self.event_keys:  # voxel grids built from the raw events, already normalised
-                grids = self._event_grids(key, frames.ravel())  # (B*W_, bins, H, W)
+                grids = self.event_grids(key, frames.ravel())  # (B*W_, bins, H, W)
                 C = grids.shape[1]
                 x = torch.from_numpy(self._geometric(grids.reshape(B, W_ * C, *grids.shape[2:]), aug))
             else:
@@ -178,7 +178,7 @@ class BatchLoader:
         """``{feature: (len(idx), S*C, H, W)}`` of the frames ``idx``, normalised, without augmentation."""
         n = len(idx)
         none = {"dx": None, "dy": None, "hflip": np.zeros(n, bool), "vflip": np.zeros(n, bool), "mask": None}
-        return self._images(np.asarray(idx), none)[0]
+        return self.images(np.asarray(idx), none)[0]
 
     def _masks(self, aug: dict, frames: int) -> torch.Tensor | None:
         """(B, frames, H, W) bool: each frame's masked rectangle (its stream in ``aug["mask_stream"]``)."""
@@ -210,7 +210,7 @@ class BatchLoader:
         metres = torch.nan_to_num(metres.float(), nan=0.0, posinf=0.0, neginf=0.0)
         return metres.clamp_(0.0, p["clip"]).div_(p["clip"])
 
-    def _event_grids(self, key: str, frames: np.ndarray) -> np.ndarray:
+    def event_grids(self, key: str, frames: np.ndarray) -> np.ndarray:
         """E2VID / DMR voxel grids (M, bins, H, W) of the events in each frame's interval
         (t_{i-1}, t_i] (DMR Eq. 8, bilinear in time), then E2VID's normalisation: the non-zero
         cells of each grid scaled to zero mean and unit standard deviation."""
@@ -253,7 +253,7 @@ class BatchLoader:
             self._period = int(np.median(d)) if len(d) else 1
         return self._period
 
-    def _draw_augmentation(self, n: int) -> dict:
+    def draw_augmentation(self, n: int) -> dict:
         cfg, rng = self.cfg, self.rng
         pad = cfg.pad
         aug = {"dx": rng.integers(0, 2 * pad + 1, n) if pad else None,

@@ -38,13 +38,11 @@ from pathlib import Path
 
 from mmds.datasets import manifest as mf
 from mmds.datasets.hub import publish_hub, pull_hub
-from mmds.datasets.manifest import FORMAT, LOCAL_STATE, MANIFEST, build_manifest, local_files, sha256_file
+from mmds.datasets.manifest import MANIFEST, build_manifest, sha256_file
 from mmds.datasets.store_errors import first_line, local_error, safe_url, scrub, secrets_of
 from mmds.datasets.validate import validate
 from mmds.datasets.writelock import dataset_writer
 from mmds.errors import MmdsError, MmdsRuntimeError, disk_full
-
-__all__ = ["FORMAT", "LOCAL_STATE", "MANIFEST", "build_manifest", "local_files", "publish", "pull", "read_manifest"]
 
 OBJECTS = "objects"
 _SHA256 = re.compile(r"[0-9a-f]{64}")

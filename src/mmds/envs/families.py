@@ -79,6 +79,7 @@ class EnvFamily:
     metrics: tuple[Metric, ...] = ()  # beyond the return, in evaluation rows (and report columns)
     layouts: bool = False  # whether `layouts=` conditions apply (procedurally generated scenes)
     usage: str = ""  # how an id of the family is written, for error messages
+    note: str = ""  # one line for `mmds envs` (action repeat, task options)
 
     def owns(self, env_id: str) -> bool:
         """Whether ``env_id`` (``"<prefix>:..."``) belongs to this family."""
@@ -104,7 +105,7 @@ _FAMILIES: dict[str, EnvFamily] = {}
 
 
 def register_family(prefix: str, *, check: Callable[[str, dict], None], defaults: FamilyDefaults,
-                    metrics: tuple[Metric, ...] = (), layouts: bool = False, usage: str = ""):
+                    metrics: tuple[Metric, ...] = (), layouts: bool = False, usage: str = "", note: str = ""):
     """Decorator: register the decorated factory ``make(env_id, **kwargs)`` as the family ``prefix``.
 
     Registering a prefix again replaces the family (a module reloaded, a test's own family).
@@ -115,7 +116,7 @@ def register_family(prefix: str, *, check: Callable[[str, dict], None], defaults
 
     def add(make: Callable[..., Any]) -> Callable[..., Any]:
         _FAMILIES[prefix] = EnvFamily(prefix, make, check, defaults, tuple(metrics), layouts,
-                                      usage or f"{prefix}:<task>")
+                                      usage or f"{prefix}:<task>", note)
         return make
 
     return add

@@ -4,14 +4,16 @@ checks that turn every mistake visible before a run into a one-line error."""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
+from mmds.config import check_fields, opt, parse_values, to_dict
 from mmds.envs import check_env_id
 from mmds.envs.conditions import get_condition
 from mmds.envs.families import EnvFamily, families_with_layouts, family_of
 from mmds.errors import MmdsError, choose
-from mmds.finetune.observe import KINDS
+from mmds.kinds import CSV, FRAMES, KV, SIZE
+from mmds.pretrain import registry
 
 ALGOS = ("sac", "ppo")
 #: DrQ's per-domain SAC settings of dm_control tasks beyond action repeat (Kostrikov et al. 2020, Table 1):
@@ -20,41 +22,71 @@ ALGOS = ("sac", "ppo")
 SAC_TASK_DEFAULTS = {"cheetah": {"lr": 2e-4}}
 MODES = ("frozen", "finetune")
 EVAL_SEED_OFFSET = 100_000
+#: --encoder kinds besides an exported encoder's folder (mmds.finetune.observe)
+KINDS = ("scratch", "got", "random", "state", "blind")
 
 @dataclass
 class EvalConfig:
-    encoder: str = "scratch"  # an exported encoder folder, scratch, random, state or blind
-    mode: str = "frozen"
-    algo: str = "sac"
-    env: str = "dmc:cartpole-swingup"
-    modalities: tuple[str, ...] = ()  # empty: an exported encoder's own; scratch / random rgb, depth
-    cameras: tuple[str, ...] = ()
-    size: int | tuple[int, int] = 0  # side or (height, width); 0: the task's (84; nav 128 x 160)
-    frame_stack: int = 0  # scratch / random / got; 0: 3 (DrQ) or 1 for got (an exported encoder brings its own)
-    fusion: str = "early"  # got: early | parallel | late (Depth Matters §3.4)
-    encoder_options: dict = field(default_factory=dict)  # scratch / got build options (got: width, blocks, ...)
-    condition: str = "normal"
-    eval_conditions: tuple[str, ...] = ("normal",)
-    frames: int = 100_000
-    seeds: int = 3
-    seed: int = 0  # first seed; seeds are seed, seed + 1, ...
-    eval_every: int = 0  # frames; 0: the task's (10k; nav 15k)
-    eval_episodes: int = 0  # 0: the task's (10; nav 50)
-    checkpoint_every: int = 10_000
-    action_repeat: int | None = None
-    profile: str = "fast"
-    parallel: int = 1  # seeds run in this many processes
-    device: str = "auto"
-    out: str = "runs/eval"
-    resume: bool = False
-    aux: str = ""  # a method trained jointly with SAC (mmds.finetune.joint): ddm, dmr, deepmdp, curl, ...
-    aux_weight: float = 1.0  # scales the --aux method's learning rate (its own Adam: a loss weight would not)
-    aux_options: dict = field(default_factory=dict)  # the method's options (its --option k=v)
-    options: dict = field(default_factory=dict)  # agent options (SACConfig / PPOConfig fields)
-    env_options: dict = field(default_factory=dict)  # task options (nav: layouts, collision, actions, ...)
+    """Options of ``mmds eval``, built by :func:`mmds.config.from_dict` from the command line, ``--config``
+    files, sweep files and a run's ``config.json`` alike; ``None``: the task family's or encoder's default."""
+
+    LABEL = "`mmds eval`"
+
+    encoder: str = opt("scratch", "An exported encoder folder (e.g. runs/a2c/encoder), or scratch (fresh conv4 trained "
+                       "by RL), got (fresh goal-guided transformer, GoT-SAC), random (frozen untrained conv4), state, "
+                       "blind.")
+    mode: str = opt("frozen", "frozen (features cached in the replay buffer) or finetune (DrQ-style: the critic "
+                    "trains the encoder).")
+    algo: str = opt("sac", "sac or ppo.")
+    env: str = opt("dmc:cartpole-swingup", "Task id, dmc:<domain>-<task> or nav:pointgoal.")
+    modalities: tuple[str, ...] = opt((), "Image modalities (rgb,depth,events; gray for --encoder got). Default: an "
+                                      "exported encoder's own streams; rgb,depth for scratch / random / got.",
+                                      kind=CSV)
+    cameras: tuple[str, ...] = opt((), "Cameras for scratch / random (default: the task's usual one).", kind=CSV)
+    size: int | tuple[int, int] | None = opt(None, "Image size for scratch / random / got: N or WxH pixels "
+                                             "(default: the task family's, 84; nav 160x128).", kind=SIZE)
+    frame_stack: int | None = opt(None, "Frames stacked for scratch / random / got (default 3, got 1; 4 with rgb "
+                                  "gives GoT's 4RGB).")
+    fusion: str = opt("early", "--encoder got: early, parallel or late (Depth Matters §3.4).")
+    encoder_options: dict = opt({}, "Build option of scratch / got key=value (repeatable), e.g. width=128.", kind=KV,
+                                flag="--encoder-option")
+    condition: str = opt("normal", "Training condition (see `mmds envs`).")
+    eval_conditions: tuple[str, ...] = opt(("normal",), "Comma-separated evaluation conditions (held-out ones "
+                                           "included).", kind=CSV)
+    frames: int = opt(100_000, "Environment frames per seed (action repeat included): 100k, 1M.", kind=FRAMES)
+    seeds: int = opt(3, "Number of seeds.", bounds=(1, 1000))
+    seed: int = opt(0, "First seed; seeds are seed, seed + 1, ...")
+    eval_every: int | None = opt(None, "Frames between evaluations (default: the task family's, 10k; nav 15k, about "
+                                 "50 episodes).", kind=FRAMES)
+    eval_episodes: int | None = opt(None, "Deterministic episodes per evaluation and condition (default: the task "
+                                    "family's, 10; nav 50).")
+    checkpoint_every: int = opt(10_000, "Frames between checkpoints.", kind=FRAMES, bounds=(1, None))
+    action_repeat: int | None = opt(None, "Physics steps per action (default: the task's usual, cartpole 8).",
+                                    bounds=(1, 1000))
+    profile: str = opt("fast", "Visual profile: fast or standard.")
+    parallel: int = opt(1, "Seeds run in this many processes.")
+    device: str = opt("auto", "auto, cpu or cuda[:N].")
+    out: str = opt("runs/eval", "Run folder (new, or with --resume).")
+    resume: bool = opt(False, "Continue every seed from its last checkpoint.")
+    aux: str = opt("", "Train a method's losses jointly with SAC (" + ", ".join(registry.aux_names()) + "). With "
+                   "--encoder scratch the method's own encoder starts fresh (the DDM / DMR papers' protocol); with an "
+                   "exported encoder (--mode finetune) its pretraining run continues online.")
+    aux_weight: float = opt(1.0, "Scales the --aux method's learning rate (it has its own Adam, which a loss weight "
+                            "would not change).", bounds=(0, None))
+    aux_options: dict = opt({}, "Option of the --aux method key=value (repeatable), e.g. mask_ratio=0.", kind=KV,
+                            flag="--aux-option")
+    options: dict = opt({}, "Agent option key=value (repeatable), e.g. batch_size=256, lr=1e-3, num_envs=8.",
+                        kind=KV, flag="--option")
+    env_options: dict = opt({}, "Task option key=value (repeatable), e.g. actions=discrete, collision=count.",
+                            kind=KV, flag="--env-option")
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return to_dict(self)
+
+    def check(self) -> EvalConfig:
+        """Every user mistake visible before starting, as one-line errors (:func:`check`)."""
+        check(self)
+        return self
 
     @property
     def family(self) -> EnvFamily:
@@ -80,18 +112,16 @@ def agent_config(cfg: EvalConfig):
     from mmds.finetune.sac import SACConfig
 
     cls = SACConfig if cfg.algo == "sac" else PPOConfig
-    known = {f.name for f in dataclasses.fields(cls)}
-    bad = sorted(set(cfg.options) - known)
-    if bad:
-        raise MmdsError(f"unknown {cfg.algo} option {bad[0]!r}: choose from {', '.join(sorted(known))}")
+    given = parse_values(cls, cfg.options, "--option", label=cfg.algo)
     family = cfg.family
     domain = cfg.env.removeprefix("dmc:").split("-")[0] if family.prefix == "dmc" else None
     per_task = (dict(family.defaults.sac) | SAC_TASK_DEFAULTS.get(domain, {})) if cfg.algo == "sac" else {}
-    return cls(**(per_task | cfg.options))
+    return cls(**(per_task | given))
 
 
 def check(cfg: EvalConfig) -> None:
     """Every user mistake we can see before starting, as one-line errors."""
+    check_fields(cfg)
     cfg = resolved(cfg)
     if cfg.algo not in ALGOS:
         raise choose("algorithm", cfg.algo, ALGOS)
@@ -117,8 +147,6 @@ def check(cfg: EvalConfig) -> None:
         raise MmdsError("--eval-conditions is empty: give at least one, e.g. normal")
     agent_config(cfg)
     if cfg.aux:
-        from mmds.pretrain import registry
-
         if cfg.aux not in registry.aux_names():
             raise choose("--aux method", cfg.aux, registry.aux_names())
         fresh = cfg.encoder == "scratch"

@@ -29,8 +29,8 @@ from mmds.checkpoint import load_checkpoint
 from mmds.errors import MmdsError, choose
 from mmds.pretrain import registry
 from mmds.pretrain.build import build_method
+from mmds.pretrain.config import PretrainConfig
 from mmds.pretrain.registry import PretrainMethod
-from mmds.pretrain.trainer import PretrainConfig
 
 #: method options that only shape offline batches: jointly, the replay batch is SAC's (``--option
 #: batch_size``) and DDM's masking is the environment's (``--condition occlusion``)

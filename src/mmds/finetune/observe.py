@@ -30,8 +30,8 @@ import numpy as np
 import torch
 
 from mmds.errors import MmdsError
+from mmds.finetune.config import KINDS
 
-KINDS = ("scratch", "got", "random", "state", "blind")
 BLIND_DIM = 50
 GOAL = "observation.goal"
 

@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+from mmds.config import from_dict, read_saved
 from mmds.errors import MmdsError
 from mmds.finetune.config import EvalConfig, agent_config, check, resolved
 from mmds.finetune.observe import resolve
@@ -55,7 +56,7 @@ def prepare_run(cfg: EvalConfig) -> tuple[EvalConfig, list[int]]:
     if out.exists() and any(out.iterdir()) and not cfg.resume:
         raise MmdsError(f"output folder {out} is not empty: add --resume to continue it, or choose a new --out")
     if cfg.resume and (out / "config.json").is_file():
-        old = json.loads((out / "config.json").read_text())["config"]
+        old = read_saved(EvalConfig, out / "config.json").to_dict()
         fixed = [k for k in ("encoder", "mode", "algo", "env", "modalities", "condition", "seed", "size", "aux")
                  if old.get(k) != cfg.to_dict()[k]]
         if fixed:
@@ -86,7 +87,7 @@ def _seed_worker(cfg_dict: dict, seed: int, folder: str, queue) -> dict:
 
     tune_malloc()
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(1, cfg_dict["parallel"])))  # no oversubscription
-    cfg = EvalConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_dict.items()})
+    cfg = from_dict(EvalConfig, cfg_dict, check=False)
     return run_seed(cfg, seed, Path(folder), progress=queue.put)
 
 

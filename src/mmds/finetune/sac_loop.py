@@ -7,31 +7,50 @@ import time
 import numpy as np
 import torch
 
-from mmds.finetune.seed_run import NAV_METRICS, SeedRun, make_eval_env
+from mmds.finetune.replay import FrameReplay
+from mmds.finetune.seed_run import SeedRun, make_eval_env
+
+
+def _replay(run: SeedRun) -> FrameReplay:
+    """The seed's replay buffer: one frame per step plus each episode's first (episodes are >= 10 steps)."""
+    cols, stack = run.feat.columns(run.state_dim)
+    total_steps = -(-run.cfg.frames // run.action_repeat)
+    capacity = min(run.acfg.replay_size, total_steps + total_steps // 10 + 16)
+    return FrameReplay(cols, run.action_dim, capacity=capacity, stack=stack)
+
+
+def _start(run: SeedRun, replay: FrameReplay) -> int:
+    """Resume from the seed's checkpoint (agent, --aux method, replay) or start afresh; returns the step."""
+    if not (run.cfg.resume and run.ckpt.is_file()):
+        for n in ("metrics.jsonl", "train.jsonl"):
+            (run.folder / n).unlink(missing_ok=True)
+        return 0
+    ck = run.load()
+    if run.aux is not None:
+        run.aux.load_state_dict(ck["aux"])
+        run.aux_opt.load_state_dict(ck["aux_opt"])
+    replay.load(run.folder / "replay", ck["replay_frames"], ck["replay_start"])
+    if run.progress:
+        run.progress(run.frame)
+    return ck["step"]
+
+
+def _update(run: SeedRun, replay: FrameReplay) -> dict:
+    """One SAC update on a sampled batch (then the --aux method's step on the same batch); its stats."""
+    feat, dev = run.feat, run.device
+    b = replay.sample(run.acfg.batch_size, run.rng)
+    stats = run.agent.update(feat.batch_input(b, "obs"), torch.from_numpy(b["action"]).to(dev),
+                             torch.from_numpy(b["reward"]).to(dev), torch.from_numpy(b["discount"]).to(dev),
+                             feat.batch_input(b, "next"), gen=run.gen)
+    if run.aux is not None:
+        stats["aux_loss"] = run.aux_update(b)
+    return stats
 
 
 def sac_loop(run: SeedRun) -> dict:
-    from mmds.finetune.replay import FrameReplay
-
     cfg, acfg, feat = run.cfg, run.acfg, run.feat
-    cols, stack = feat.columns(run.state_dim)
-    total_steps = -(-cfg.frames // run.action_repeat)
-    # one frame per step plus each episode's first frame (episodes are >= 10 steps)
-    capacity = min(acfg.replay_size, total_steps + total_steps // 10 + 16)
-    replay = FrameReplay(cols, run.action_dim, capacity=capacity, stack=stack)
-    step = 0
-    if cfg.resume and run.ckpt.is_file():
-        ck = run.load()
-        if run.aux is not None:
-            run.aux.load_state_dict(ck["aux"])
-            run.aux_opt.load_state_dict(ck["aux_opt"])
-        replay.load(run.folder / "replay", ck["replay_frames"], ck["replay_start"])
-        step = ck["step"]
-        if run.progress:
-            run.progress(run.frame)
-    else:
-        for n in ("metrics.jsonl", "train.jsonl"):
-            (run.folder / n).unlink(missing_ok=True)
+    replay = _replay(run)
+    step = _start(run, replay)
     env = make_eval_env(cfg, run.source, cfg.condition, run.seed)
     last_ckpt = run.frame
 
@@ -61,19 +80,13 @@ def sac_loop(run: SeedRun) -> dict:
             ep_steps += 1
             run.frame += run.action_repeat
             if step >= acfg.seed_steps and len(replay) >= 1:
-                b = replay.sample(acfg.batch_size, run.rng)
-                stats.append(run.agent.update(feat.batch_input(b, "obs"), torch.from_numpy(b["action"]).to(run.device),
-                                              torch.from_numpy(b["reward"]).to(run.device),
-                                              torch.from_numpy(b["discount"]).to(run.device),
-                                              feat.batch_input(b, "next"), gen=run.gen))
-                if run.aux is not None:
-                    stats[-1]["aux_loss"] = run.aux_update(b)
+                stats.append(_update(run, replay))
             if run.progress:
                 run.progress(run.action_repeat)
         run.episode += 1
         means = {k: float(np.mean([s[k] for s in stats if k in s])) for k in dict.fromkeys(k for s in stats for k in s)}
-        nav = {k: info[k] for k in NAV_METRICS if k in info}  # nav: the episode's success, SPL, collisions
-        run.log("train.jsonl", {"frame": run.frame, "episode": run.episode, "return": ret, "steps": ep_steps, **nav,
+        extra = {k: info[k] for k in cfg.family.metric_keys if k in info}  # the family's (nav: success, SPL, ...)
+        run.log("train.jsonl", {"frame": run.frame, "episode": run.episode, "return": ret, "steps": ep_steps, **extra,
                                 "fps": round(ep_steps * run.action_repeat / max(time.perf_counter() - t_ep, 1e-9), 1),
                                 **means})
         if run.frame - last_ckpt >= cfg.checkpoint_every and run.frame < cfg.frames:

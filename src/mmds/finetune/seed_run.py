@@ -13,7 +13,7 @@ import torch
 
 from mmds.checkpoint import load_checkpoint, save_checkpoint
 from mmds.device import resolve_device
-from mmds.envs.families import Metric, family_of, registered_families
+from mmds.envs.families import Metric, registered_families
 from mmds.finetune.config import EVAL_SEED_OFFSET, EvalConfig, agent_config
 from mmds.finetune.observe import (
     BLIND_DIM,
@@ -99,11 +99,6 @@ def make_eval_env(cfg: EvalConfig, source: Source, condition: str, seed: int):
                     condition=condition, seed=seed, action_repeat=cfg.action_repeat, profile=cfg.profile,
                     event_bins=bins[0] if bins else 5,  # the voxel grid the encoder was trained on
                     env_options=dict(cfg.env_options))
-
-
-#: info keys of nav tasks logged per episode (training rows of sac_loop.py; kept for it: the family's
-#: ``metric_keys`` are the general form)
-NAV_METRICS = family_of("nav:pointgoal").metric_keys
 
 
 def episode_metrics(infos: list[dict], metrics: Sequence[Metric] | None = None) -> dict:

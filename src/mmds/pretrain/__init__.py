@@ -5,8 +5,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from mmds.pretrain.config import PretrainConfig
+
 if TYPE_CHECKING:
-    from mmds.pretrain.trainer import METHODS, PretrainConfig, pretrain
+    from mmds.pretrain.trainer import METHODS, pretrain
 
 __all__ = ["METHODS", "PretrainConfig", "pretrain"]
 
@@ -14,7 +16,7 @@ __all__ = ["METHODS", "PretrainConfig", "pretrain"]
 def __getattr__(name: str) -> Any:
     """The trainer's names, imported on first use: listing the methods (``mmds --help``) goes through
     this package's registry without loading torch."""
-    if name in __all__:
+    if name in ("METHODS", "pretrain"):
         from mmds.pretrain import trainer  # torch: only when a name of the trainer is asked for
 
         return getattr(trainer, name)

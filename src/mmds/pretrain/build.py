@@ -1,4 +1,4 @@
-"""Methods and their encoders, built from a :class:`~mmds.pretrain.trainer.PretrainConfig`.
+"""Methods and their encoders, built from a :class:`~mmds.pretrain.config.PretrainConfig`.
 
 Used by the trainer and by ``mmds eval --aux`` (which trains a method's losses jointly with SAC),
 so both build exactly the same modules. What differs per method is its registry entry
@@ -18,7 +18,6 @@ conv trunks per modality).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -26,12 +25,13 @@ import torch
 from torch import nn
 
 from mmds import encoders
+from mmds.config import from_dict
 from mmds.errors import MmdsError
 from mmds.pretrain import registry
 from mmds.pretrain.registry import MethodEntry, PretrainMethod
 
 if TYPE_CHECKING:
-    from mmds.pretrain.trainer import PretrainConfig
+    from mmds.pretrain.config import PretrainConfig
 
 
 @dataclass
@@ -82,11 +82,7 @@ def method_config(cfg: PretrainConfig, entry: MethodEntry) -> Any:
     method without options, whose ``--option``s, ``--lr`` and ``--batch-size`` go unused)."""
     if entry.config is None:
         return None
-    known = {f.name for f in dataclasses.fields(entry.config)}
-    bad = sorted(set(cfg.options) - known)
-    if bad:
-        raise MmdsError(f"unknown {cfg.method} option {bad[0]!r}: choose from {', '.join(sorted(known))}")
-    mcfg = entry.config(**cfg.options)
+    mcfg = from_dict(entry.config, cfg.options, "--option", check=False, label=cfg.method)
     if cfg.lr is not None:
         mcfg.lr = cfg.lr
     if cfg.batch_size is not None:

@@ -43,7 +43,7 @@ def encode_all(encoder, cache, episodes: list[int], batch_size: int = 256) -> tu
     feats = []
     for lo in range(0, len(frames), batch_size):
         idx = frames[lo:lo + batch_size]
-        obs, _ = loader._images(idx, loader._draw_augmentation(len(idx)))
+        obs, _ = loader.images(idx, loader.draw_augmentation(len(idx)))
         feats.append(encoder({k: v.to(device) for k, v in obs.items()}).float().cpu().numpy())
     if "observation.physics" not in cache.arrays:
         raise MmdsError("the dataset has no observation.physics column to probe against")

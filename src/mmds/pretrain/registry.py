@@ -222,11 +222,11 @@ def listings() -> list[Listing]:
     """Name, aux and help of every method, in listing order, without importing mmds' own."""
     out: list[Listing] = []
     for module in BUILTIN_MODULES:
-        declared = _declared(module)
-        if declared is None:  # not written with literals: ask the module itself
+        found = declared(module)
+        if found is None:  # not written with literals: ask the module itself
             importlib.import_module(f"{__package__}.{module}")
-            declared = [_listing(e) for e in _ENTRIES.values() if e.module == f"{__package__}.{module}"]
-        out += declared
+            found = [_listing(e) for e in _ENTRIES.values() if e.module == f"{__package__}.{module}"]
+        out += found
     builtin = {f"{__package__}.{m}" for m in BUILTIN_MODULES}
     return out + [_listing(e) for e in _ENTRIES.values() if e.module not in builtin]
 
@@ -258,7 +258,7 @@ def _import_builtins() -> None:
 def _builtin_owner(name: str) -> str | None:
     """The module of mmds' own that declares ``name`` (None: none)."""
     for module in BUILTIN_MODULES:
-        if any(x.name == name for x in _declared(module) or ()):
+        if any(x.name == name for x in declared(module) or ()):
             return f"{__package__}.{module}"
     return None
 
@@ -266,7 +266,7 @@ def _builtin_owner(name: str) -> str | None:
 _DECLARED: dict[str, list[Listing] | None] = {}
 
 
-def _declared(module: str) -> list[Listing] | None:
+def declared(module: str) -> list[Listing] | None:
     """The ``@register_method(...)`` calls of one of mmds' own modules, read from its source
     (cached); None where one is not written with literal ``name``, ``aux`` and ``help``."""
     if module not in _DECLARED:

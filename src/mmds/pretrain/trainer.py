@@ -16,7 +16,7 @@ import dataclasses
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,11 +30,12 @@ from mmds.datasets.cache import DecodedCache, load_cache
 from mmds.datasets.loader import BatchLoader, LoaderConfig
 from mmds.device import resolve_device
 from mmds.encoders.got import GOT_DEPTH_CLIP
-from mmds.errors import MmdsError, MmdsRuntimeError, choose
+from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.fsio import write_json_atomic
 from mmds.perf import tune_malloc
 from mmds.pretrain import outputs, registry, spread
 from mmds.pretrain.build import build_method, resolve_encoder
+from mmds.pretrain.config import PretrainConfig
 from mmds.pretrain.distributed import Dist, init_distributed
 from mmds.pretrain.outputs import MetricsLog
 from mmds.pretrain.registry import PretrainMethod
@@ -46,36 +47,6 @@ def __getattr__(name: str) -> tuple[str, ...]:
     if name == "METHODS":
         return registry.names()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-@dataclass
-class PretrainConfig:
-    """Options of ``mmds pretrain`` (the same names on the command line and in ``--config`` files)."""
-
-    method: str = "a2c"
-    data: str = ""
-    encoder: str = "auto"  # auto: the method's paper encoder (mmds.pretrain.build)
-    steps: int = 1000
-    batch_size: int | None = None  # method default
-    lr: float | None = None  # method default
-    frame_stack: int = 3
-    streams: tuple[str, ...] | None = None
-    out: str = "runs/pretrain"
-    resume: bool = False
-    seed: int = 0
-    device: str = "auto"
-    checkpoint_every: int = 100
-    log_every: int = 10
-    no_attention: bool = False
-    precision: str = "auto"  # auto (bf16 autocast on CUDA, fp32 on CPU), bf16 or fp32
-    compile: bool = False  # torch.compile the method's loss (forward + backward graphs)
-    compile_backend: str = "inductor"  # any torch.compile backend (aot_eager: no C compiler needed)
-    tensorboard: bool = True  # also log metrics to DIR/tensorboard
-    options: dict = field(default_factory=dict)  # method-specific (e.g. queue_size, momentum)
-    holdout: float = 0.1  # fraction of episodes held out of training (the feature-spread check)
-
-    def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
 
 @dataclass
@@ -128,13 +99,7 @@ class _State:
 def pretrain(cfg: PretrainConfig, progress: Callable[[int], None] | None = None) -> dict:
     """Train ``cfg.method`` on the dataset ``cfg.data``; returns the summary (also in summary.json).
     Under ``torchrun`` every process trains a data-parallel replica (:mod:`mmds.pretrain.distributed`)."""
-    methods = registry.names()
-    if cfg.method not in methods:
-        raise choose("method", cfg.method, methods)
-    if cfg.steps < 0:
-        raise MmdsError("--steps must be at least 0")
-    if cfg.precision not in ("auto", "bf16", "fp32"):
-        raise MmdsError(f"unknown --precision {cfg.precision!r}: choose auto, bf16 or fp32")
+    cfg.check()
     out = Path(cfg.out)
     ckpt_path = out / "checkpoint.pt"
     if out.exists() and any(out.iterdir()) and not cfg.resume:
@@ -159,8 +124,6 @@ def pretrain(cfg: PretrainConfig, progress: Callable[[int], None] | None = None)
 def _pretrain(run: _Run, progress: Callable[[int], None] | None) -> dict:
     cfg, dist = run.cfg, run.dist
     arch = resolve_encoder(cfg.method, cfg.encoder, cfg.no_attention)
-    if not 0 <= cfg.holdout < 1:
-        raise MmdsError(f"--holdout must be in [0, 1), got {cfg.holdout}")
     data = _load_data(run, arch)
     st, mcfg, warnings = _setup(run, data)
     dist.barrier()  # every rank has checked the output folder before rank 0 writes into it

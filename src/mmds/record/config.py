@@ -6,6 +6,7 @@ from dataclasses import dataclass, replace
 
 from mmds.cluster import check_address, check_backend, require_ray
 from mmds.config import check_fields, opt, to_dict
+from mmds.envs.families import family_of
 from mmds.errors import MmdsError
 from mmds.kinds import CSV, KV, SIZE
 
@@ -104,5 +105,5 @@ class CollectConfig:
 
 
 def default_size(env: str) -> int | tuple[int, int]:
-    """The image size of a task family: 84 (dm_control, DrQ); nav 128 x 160 (Depth Matters)."""
-    return (128, 160) if str(env).startswith("nav:") else 84
+    """The image size of ``env``'s task family (dm_control 84, DrQ; nav 128 x 160, Depth Matters)."""
+    return family_of(env).defaults.size

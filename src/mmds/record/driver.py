@@ -9,7 +9,6 @@ order (see :mod:`mmds.datasets.layout` for the crash-safe commit).
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import sys
 import time
@@ -17,7 +16,7 @@ from pathlib import Path
 
 from mmds import fsio
 from mmds.cluster import check_fits, connected
-from mmds.config import from_dict
+from mmds.config import read_saved
 from mmds.datasets import layout, lerobot_io
 from mmds.datasets.writelock import dataset_writer
 from mmds.envs import renderer
@@ -40,7 +39,7 @@ def _prepare(cfg: CollectConfig, root: Path) -> list[int]:
         if not cfg.resume:
             raise MmdsError(f"output folder {root} already holds a collection: add --resume to continue it, "
                             "or choose a new --out")
-        old = _saved_config(saved)
+        old = read_saved(CollectConfig, saved).to_dict()
         new = cfg.to_dict()
         for key in RESUME_FIXED:
             if old.get(key) != new.get(key):
@@ -49,21 +48,6 @@ def _prepare(cfg: CollectConfig, root: Path) -> list[int]:
         layout.clean_interrupted(root)
     done = {e["episode_index"] for e in layout.committed_episodes(root)} | set(layout.finished_staged(root))
     return [i for i in range(cfg.episodes) if i not in done]
-
-
-def _saved_config(saved: Path) -> dict:
-    """The options a collection was started with (``.mmds/collect.json``), read as a
-    :class:`CollectConfig` would be (a damaged or mistyped file is one line)."""
-    try:
-        data = json.loads(saved.read_text())
-    except (OSError, ValueError, RecursionError) as exc:
-        raise MmdsRuntimeError(f"{saved}: not readable JSON ({type(exc).__name__}): it was damaged; start a new "
-                               "--out") from None
-    config = data.get("config") if isinstance(data, dict) else None
-    try:
-        return from_dict(CollectConfig, config, str(saved), check=False).to_dict()
-    except MmdsError as exc:
-        raise MmdsRuntimeError(f"{exc}: it was damaged or written by hand; start a new --out") from None
 
 
 def dataset_meta(cfg: CollectConfig, env) -> dict:

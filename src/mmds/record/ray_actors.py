@@ -142,7 +142,7 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
                         raise MmdsRuntimeError(f"collection failed on episode {index}: {_cause(exc)}") from None
                     except ray_errors as exc:
                         if getattr(exc, "actor_init_failed", False):  # its __init__ raised: no retry helps
-                            raise MmdsRuntimeError(f"a collection worker could not start: {_init_cause(exc)}") from None
+                            raise MmdsRuntimeError(f"a collection worker could not start: {init_cause(exc)}") from None
                         raise MmdsRuntimeError(f"a collection worker was lost {RETRIES} times (episode {index}, "
                                                f"{type(exc).__name__}): run again with --resume") from None
                     if "files" in result:
@@ -165,7 +165,7 @@ def run_ray(cfg, root: Path, todo: list[int], progress: Callable[[int], None] | 
                 marker.unlink()
 
 
-def _init_cause(exc) -> str:
+def init_cause(exc) -> str:
     """The exception an actor's ``__init__`` raised, from Ray's text of it (the last line naming it)."""
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     for ln in reversed(lines):

@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from mmds.config import from_dict
 from mmds.errors import MmdsError, choose
 
 EVENT_DTYPE = np.dtype([("x", np.uint16), ("y", np.uint16), ("t_ns", np.int64), ("p", np.int8)])
@@ -91,11 +92,8 @@ def event_config(spec: str | EventConfig | dict | None, **overrides) -> EventCon
         if spec not in EVENT_PRESETS:
             raise choose("event preset", spec, list(EVENT_PRESETS))
         cfg = EVENT_PRESETS[spec]
-    elif isinstance(spec, dict):
-        unknown = set(spec) - set(EventConfig.__dataclass_fields__)
-        if unknown:
-            raise choose("event parameter", sorted(unknown)[0], list(EventConfig.__dataclass_fields__))
-        cfg = EventConfig(**spec)
+    elif isinstance(spec, dict):  # every key known, every value of its type: one line otherwise
+        cfg = from_dict(EventConfig, spec, "events", check=False, label="the event simulator")
     else:
         cfg = spec
     return replace(cfg, **overrides).validate() if overrides else cfg.validate()

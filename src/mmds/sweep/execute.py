@@ -43,6 +43,7 @@ from mmds.cluster import (
     require_ray,
     worker_environment,
 )
+from mmds.config import read_saved
 from mmds.datasets.layout import committed_episodes
 from mmds.datasets.writelock import dataset_writer
 from mmds.errors import MmdsError, MmdsRuntimeError
@@ -96,13 +97,13 @@ _FIXED = {"pretrain": ("method", "data", "encoder", "steps", "batch_size", "lr",
 
 
 def _made_with(job: Job) -> dict | None:
-    """The options a job's existing output was made with (None: nothing recorded)."""
+    """The options a job's existing output was made with (None: nothing recorded), read back through
+    its config class (a damaged record is one line, not a silent re-run)."""
     out = Path(job.config.out)
     f = out / ".mmds" / "collect.json" if job.kind == "dataset" else out / "config.json"
-    try:
-        return json.loads(f.read_text())["config"]
-    except (OSError, ValueError, KeyError, TypeError):
+    if not f.is_file():
         return None
+    return read_saved(type(job.config), f).to_dict()
 
 
 def stale(job: Job) -> str:
@@ -127,7 +128,13 @@ def is_done(job: Job) -> bool:
     if job.kind == "pretrain":
         return _pretrained(Path(cfg.out)) and (not job.probe or (Path(cfg.out) / "probe.json").is_file())
     s = Path(cfg.out) / f"seed_{job.seed}" / "summary.json"
-    return s.is_file() and json.loads(s.read_text()).get("frames", 0) >= cfg.frames
+    if not s.is_file():
+        return False
+    try:
+        frames = json.loads(s.read_text()).get("frames", 0)
+    except (OSError, ValueError, AttributeError):
+        return False  # damaged: the seed runs again (it resumes from its checkpoint)
+    return isinstance(frames, int) and frames >= cfg.frames
 
 
 def _units(job: Job) -> int:

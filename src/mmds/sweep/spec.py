@@ -26,23 +26,22 @@ as YAML) changes a file without editing it.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mmds.config import from_dict
+from mmds.config import checked, from_dict, parse_values
 from mmds.errors import MmdsError
+from mmds.finetune.config import KINDS, EvalConfig
+from mmds.pretrain.config import PretrainConfig
 from mmds.record.config import CollectConfig
-from mmds.values import frames, image_size
 
 TOP = ("name", "description", "out", "seeds", "seed", "resources", "defaults", "datasets", "pretrain", "grid", "runs")
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,79}")
 #: fields the sweep sets itself (folders, resuming, processes)
 _OWNED = {"out", "resume", "parallel", "extra"}
 _MAX_RUNS = 10_000
-_MAX_SEEDS = 1_000
 
 
 @dataclass
@@ -163,30 +162,6 @@ def _resources(value, where: str, default: tuple[float, float]) -> tuple[float, 
     return float(cpus), float(gpus)
 
 
-def _fields(cls, opts: dict, where: str, owned: set[str]) -> dict:
-    known = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
-    bad = sorted(k for k in opts if k not in known or k in owned)
-    if bad:
-        raise MmdsError(f"{where}: unknown option {bad[0]!r}: choose from "
-                        f"{', '.join(sorted(k for k in known if k not in owned))}")
-    out = {}
-    for k, v in opts.items():
-        kind = str(known[k].type)
-        if k == "size" and isinstance(v, str):
-            h, w = image_size(v)
-            v = h if h == w else (h, w)
-        elif k == "size" and isinstance(v, list):
-            v = tuple(v)
-        elif "tuple" in kind and isinstance(v, str):
-            v = tuple(x.strip() for x in v.split(",") if x.strip())
-        elif "tuple" in kind and isinstance(v, list):
-            v = tuple(v)
-        elif k in ("frames", "eval_every", "checkpoint_every") and isinstance(v, str):
-            v = frames(v)
-        out[k] = v
-    return out
-
-
 def _dataset_job(name: str, opts: dict, root: Path, where: str) -> Job:
     res = _resources(opts.pop("resources", None), where, (1.0, 0.0))
     owned = (*_OWNED, "resume", "backend", "ray_address", "ray_num_cpus", "ray_num_gpus", "ray_staging")
@@ -207,14 +182,11 @@ def _data_ref(value, root: Path, datasets: dict, where: str) -> str:
 
 
 def _pretrain_job(name: str, opts: dict, root: Path, datasets: dict, res: tuple, where: str) -> Job:
-    from mmds.pretrain import PretrainConfig
-
     cpus, gpus = _resources(opts.pop("resources", None), where, res)
     probe = opts.pop("probe", False)
     opts["data"] = _data_ref(opts.get("data"), root, datasets, where)
-    kw = _fields(PretrainConfig, opts, where, _OWNED)
-    kw.setdefault("tensorboard", False)
-    cfg = PretrainConfig(**kw, out=str(root / "pretrain" / name))
+    opts.setdefault("tensorboard", False)
+    cfg = from_dict(PretrainConfig, opts, where, owned=_OWNED, out=str(root / "pretrain" / name))
     if probe is True:
         probe = cfg.data
     elif probe:
@@ -264,14 +236,9 @@ def _short(value) -> str:
     return re.sub(r"[^A-Za-z0-9_.+-]", "-", s)[:40] or "x"
 
 
-def _eval_config(name: str, opts: dict, root: Path, pretrains: dict, where: str):
-    from mmds.finetune import EvalConfig
-    from mmds.finetune.observe import KINDS
-
-    kw = _fields(EvalConfig, opts, where, _OWNED)
+def _eval_config(name: str, opts: dict, root: Path, pretrains: dict, where: str) -> EvalConfig:
+    kw = parse_values(EvalConfig, opts, where, _OWNED)
     enc = kw.get("encoder", "scratch")
-    if not isinstance(enc, str):
-        raise MmdsError(f"{where}: encoder: give a kind ({', '.join(KINDS)}), pretrain:NAME or a folder")
     if enc.startswith("pretrain:"):
         ref = enc.split(":", 1)[1]
         if ref not in pretrains:
@@ -279,23 +246,7 @@ def _eval_config(name: str, opts: dict, root: Path, pretrains: dict, where: str)
         kw["encoder"] = str(root / "pretrain" / ref / "encoder")
     elif enc not in KINDS:
         kw["encoder"] = str(Path(enc).expanduser().resolve())
-    for k in ("seeds", "seed", "frames", "eval_every", "eval_episodes", "frame_stack", "checkpoint_every"):
-        v = kw.get(k)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int)):
-            raise MmdsError(f"{where}: {k} must be a whole number, got {v!r}")
-    if not 1 <= kw.get("seeds", 1) <= _MAX_SEEDS:
-        raise MmdsError(f"{where}: seeds must be from 1 to {_MAX_SEEDS}, got {kw.get('seeds')}")
-    try:
-        cfg = EvalConfig(**kw, out=str(root / "runs" / name), resume=True)
-    except TypeError as exc:
-        raise MmdsError(f"{where}: {exc}") from None
+    cfg = from_dict(EvalConfig, {}, where, check=False, **kw, out=str(root / "runs" / name), resume=True)
     if not enc.startswith("pretrain:"):  # the rest is checked when its encoder exists
-        from mmds.finetune.config import check
-
-        try:
-            check(cfg)
-        except MmdsError as exc:
-            raise MmdsError(f"{where}: {exc}") from None
-        except (TypeError, ValueError, AttributeError) as exc:  # a value of the wrong type
-            raise MmdsError(f"{where}: an option has a value of the wrong type ({exc})") from None
+        checked(cfg, where)
     return cfg

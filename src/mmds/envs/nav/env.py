@@ -32,8 +32,6 @@ from mmds.envs.task import BaseTask
 from mmds.errors import MmdsError
 from mmds.spec import StreamSpec
 
-__all__ = ["DEPTH_MAX", "NavEnv", "NavTask", "nav_options", "parse_nav_id"]
-
 DEPTH_MAX = 10.0  # m stored in datasets (encoders clip further: GoT at 5 m)
 
 

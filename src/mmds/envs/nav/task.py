@@ -31,9 +31,7 @@ from dm_env import specs
 
 from mmds.envs.nav.layout import CLEARANCE, ROBOT_RADIUS, Geodesic, Layout, clearance_cost, generate, layout_seeds
 from mmds.envs.nav.model import NavPhysics, apply_layout, load_physics
-from mmds.envs.nav.options import ACTIONS, COLLISIONS, DISCRETE, NavOptions
-
-__all__ = ["ACTIONS", "COLLISIONS", "DISCRETE", "EXPERT_MARGIN", "NavOptions", "PointGoal", "load"]
+from mmds.envs.nav.options import NavOptions
 
 EXPERT_MARGIN = 0.35  # m of clearance the expert's plan prefers
 
