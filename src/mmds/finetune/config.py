@@ -6,14 +6,18 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mmds.config import check_fields, opt, parse_values, to_dict
-from mmds.envs import check_env_id
-from mmds.envs.conditions import get_condition
-from mmds.envs.families import EnvFamily, families_with_layouts, family_of
 from mmds.errors import MmdsError, choose
 from mmds.kinds import CSV, FRAMES, KV, SIZE
 from mmds.pretrain import registry
+
+if TYPE_CHECKING:
+    from mmds.envs.families import EnvFamily
+
+# mmds.envs (the family registry, conditions) is imported inside the functions that use it: the package
+# loads SciPy (~1.4 s), and the command line builds its options from this module
 
 ALGOS = ("sac", "ppo")
 #: DrQ's per-domain SAC settings of dm_control tasks beyond action repeat (Kostrikov et al. 2020, Table 1):
@@ -91,6 +95,8 @@ class EvalConfig:
     @property
     def family(self) -> EnvFamily:
         """The env family of ``env`` (its prefix's entry in :mod:`mmds.envs.families`); MmdsError if unknown."""
+        from mmds.envs.families import family_of
+
         return family_of(str(self.env))
 
 
@@ -134,6 +140,10 @@ def check(cfg: EvalConfig) -> None:
                     ("--eval-episodes", cfg.eval_episodes), ("--parallel", cfg.parallel)):
         if v < 1:
             raise MmdsError(f"{name} must be at least 1, got {v}")
+    from mmds.envs import check_env_id
+    from mmds.envs.conditions import get_condition
+    from mmds.envs.families import families_with_layouts
+
     check_env_id(cfg.env, cfg.env_options)
     for c in (cfg.condition, *cfg.eval_conditions):
         if get_condition(c).layouts and not cfg.family.layouts:

@@ -6,7 +6,6 @@ from dataclasses import dataclass, replace
 
 from mmds.cluster import check_address, check_backend, require_ray
 from mmds.config import check_fields, opt, to_dict
-from mmds.envs.families import family_of
 from mmds.errors import MmdsError
 from mmds.kinds import CSV, KV, SIZE
 
@@ -106,4 +105,6 @@ class CollectConfig:
 
 def default_size(env: str) -> int | tuple[int, int]:
     """The image size of ``env``'s task family (dm_control 84, DrQ; nav 128 x 160, Depth Matters)."""
+    from mmds.envs.families import family_of  # the envs package loads SciPy (~1.4 s): not for `mmds --help`
+
     return family_of(env).defaults.size
