@@ -184,3 +184,22 @@ def test_a_damaged_dataset_meta_is_one_line(change, message, tmp_path):
 
     rep = validate(tmp_path)
     assert not rep.ok and message in rep.errors[0]
+
+
+@pytest.mark.parametrize(("bad", "message"), [
+    ({"frame_stack": "3"}, "frame_stack: expected a whole number, got '3'"),
+    ({"steps": -1}, "steps must be at least 0"),
+    ({"normalisation": {"observation.images.fixed": 3}}, "normalisation must map features"),
+    ({"planted": 1}, "unknown option 'planted' for an encoder.json"),
+])
+def test_a_mistyped_encoder_json_is_one_line(tmp_path, bad, message):
+    from mmds import encoders
+
+    enc = encoders.build("conv4", {"observation.images.fixed": 3}, (32, 32))
+    path = encoders.export(enc, tmp_path / "e", method="curl", frame_stack=1, steps=2)
+    assert encoders.load(path).feature_dim == enc.feature_dim
+    cfg = json.loads((path / "encoder.json").read_text())
+    (path / "encoder.json").write_text(json.dumps(cfg | bad))
+    with pytest.raises(MmdsRuntimeError) as info:
+        encoders.load(path)
+    assert message in str(info.value) and "\n" not in str(info.value)

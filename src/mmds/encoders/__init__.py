@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from mmds.config import from_dict, opt
 from mmds.errors import MmdsError, MmdsRuntimeError, choose
+from mmds.kinds import JSON_INT, PLAIN
 
 ENCODER_FORMAT = "mmds-encoder/1"
 
@@ -88,9 +91,31 @@ GOT_LIMITS = {"width": 1024, "blocks": 12, "heads": 16}
 _FEATURE = re.compile(r"observation\.(images|events)\.[A-Za-z0-9_]{1,64}")
 
 
+@dataclass
+class EncoderFile:
+    """``encoder.json`` read as a typed model (strict JSON kinds; every key known): what an export
+    wrote, from :func:`build` and the exporter's extras (method, frame stack, normalisation, ...)."""
+
+    LABEL = "an encoder.json"
+
+    format: str = opt(help="mmds-encoder/1.")
+    arch: str = opt(help="The architecture (a key of REGISTRY).")
+    streams: dict = opt(help="Input feature -> stacked channels.", kind=PLAIN)
+    image_size: list = opt(help="[height, width] in pixels.", kind=PLAIN)
+    kwargs: dict = opt({}, "The architecture's build options.", kind=PLAIN)
+    feature_dim: int | None = opt(None, "Feature size.", kind=JSON_INT, bounds=(1, MAX_WIDTH))
+    method: str | None = opt(None, "The pretraining method (or --encoder kind) that made it.")
+    frame_stack: int | None = opt(None, "Frames stacked per input.", kind=JSON_INT, bounds=(1, 64))
+    normalisation: dict | None = opt(None, "Per-feature input normalisation the loader applied.", kind=PLAIN)
+    dataset: str | None = opt(None, "The dataset it was trained on.")
+    dataset_fingerprint: str | None = opt(None, "That dataset's cache fingerprint.")
+    steps: int | None = opt(None, "Pretraining steps.", kind=JSON_INT, bounds=(0, None))
+
+
 def check_config(cfg: object, where: Path) -> None:
-    """An encoder.json from anywhere is data: its architecture, streams, image size and any integer in
-    its kwargs are bounded before anything is built (a hostile one must not allocate gigabytes)."""
+    """An encoder.json from anywhere is data: read through :class:`EncoderFile`, then its architecture,
+    streams, image size and any integer in its kwargs are bounded before anything is built (a hostile
+    one must not allocate gigabytes)."""
     def bad(what: str) -> MmdsRuntimeError:
         return MmdsRuntimeError(f"{where}: {what}: not an encoder mmds exported (refusing to build it)")
 
@@ -98,6 +123,13 @@ def check_config(cfg: object, where: Path) -> None:
         raise bad("not a JSON object")
     if cfg.get("format") != ENCODER_FORMAT:
         raise MmdsError(f"{where}: unknown format {str(cfg.get('format'))[:40]!r} (expected {ENCODER_FORMAT})")
+    try:
+        from_dict(EncoderFile, cfg, str(where), check=False)
+    except MmdsError as exc:
+        raise MmdsRuntimeError(f"{exc}: not an encoder mmds exported (refusing to build it)") from None
+    norm = cfg.get("normalisation") or {}
+    if not all(isinstance(n, dict) and isinstance(n.get("kind"), str) for n in norm.values()):
+        raise bad("normalisation must map features to {kind: ...}")
     if cfg.get("arch") not in REGISTRY:
         raise bad(f"arch {str(cfg.get('arch'))[:40]!r} is not one of {', '.join(REGISTRY)}")
     streams, size, kwargs = cfg.get("streams"), cfg.get("image_size"), cfg.get("kwargs", {})
