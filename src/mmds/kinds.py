@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from mmds.errors import MmdsError
+from mmds.values import image_size
 from mmds.values import options as parse_options
 
 MAX_TEXT = 4096  # characters of a text value
@@ -115,12 +116,9 @@ def _size(v):
         hw = (int(v[0]), int(v[1]))
     elif isinstance(v, str) and len(v) < 40:
         try:
-            parts = [int(x) for x in v.lower().split("x")]
-        except ValueError:
+            hw = image_size(v)
+        except MmdsError:
             raise Bad from None
-        if len(parts) not in (1, 2):
-            raise Bad
-        hw = (parts[0], parts[0]) if len(parts) == 1 else (parts[1], parts[0])
     else:
         raise Bad
     if min(hw) < 1 or max(hw) > 16384:

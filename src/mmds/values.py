@@ -1,5 +1,5 @@
-"""Parsers of option values shared by the command line, ``--config`` files and sweep files:
-comma lists, ``key=value`` options, frame counts (``100k``) and image sizes (``N`` or ``WxH``).
+"""Parsers of option text: ``key=value`` options and image sizes (``N`` or ``WxH``), used by the
+value kinds of :mod:`mmds.kinds` and by ``--storage-option``.
 At the bottom of the package: imports only :mod:`mmds.errors`."""
 
 from __future__ import annotations
@@ -7,10 +7,6 @@ from __future__ import annotations
 import json
 
 from mmds.errors import MmdsError
-
-
-def csv(value: str) -> tuple[str, ...]:
-    return tuple(v.strip() for v in value.split(",") if v.strip())
 
 
 def options(pairs: list[str]) -> dict:
@@ -32,17 +28,6 @@ def storage_options(pairs: list[str]) -> dict:
     if "endpoint_url" in opts:  # s3fs takes it inside client_kwargs
         opts.setdefault("client_kwargs", {})["endpoint_url"] = opts.pop("endpoint_url")
     return opts
-
-
-def frames(value: str) -> int:
-    """``100k`` / ``1.5M`` / ``20000`` -> frames."""
-    v = str(value).strip().lower().replace("_", "")
-    mult = {"k": 1_000, "m": 1_000_000}.get(v[-1:], 1)
-    try:
-        n = float(v[:-1] if mult > 1 else v) * mult
-    except ValueError:
-        raise MmdsError(f"--frames {value!r}: expected a number such as 100k, 500000 or 1M") from None
-    return int(n)
 
 
 def image_size(value: str) -> tuple[int, int]:
