@@ -59,7 +59,11 @@ WANT=$(cat requirements.lock pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$STAMP" 2>/dev/null)" != "$WANT" ] || ! "$VENV/bin/python" -c 'import mmds' 2>/dev/null; then
   echo "bootstrap: installing dependencies into $VENV (first time: a few minutes, torch is large)" >&2
   [ -x "$VENV/bin/uv" ] || "$VENV/bin/python" -m pip install -q --disable-pip-version-check "uv==0.13.15"
-  "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" -r requirements.lock
+  # --compile-bytecode: uv writes no .pyc by default, so with PYTHONDONTWRITEBYTECODE set (containers, CI)
+  # or read-only site-packages every process would compile torch and lerobot from source (seconds each).
+  "$VENV/bin/uv" pip install -q --compile-bytecode --python "$VENV/bin/python" -r requirements.lock
   "$VENV/bin/uv" pip install -q --python "$VENV/bin/python" --no-deps -e .
   echo "$WANT" > "$STAMP"
 fi
+# mmds' own bytecode (checked by mtime, so a no-op when up to date): test subprocesses then skip compiling it.
+"$VENV/bin/python" -m compileall -q src >/dev/null || true

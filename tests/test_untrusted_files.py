@@ -127,3 +127,20 @@ def test_a_rebuilt_cache_deletes_only_the_caches_mmds_made(dataset, tmp_path):
     assert c.n_frames == 4
     assert not old.exists() and not dead_build.exists()
     assert (lookalike / "notes.txt").read_text() == "mine" and other.is_dir()
+
+
+def test_workers_are_capped_by_the_cpus_and_memory_available(tmp_path):
+    from mmds import perf
+
+    cpus = perf.available_cpus()
+    n, note = perf.worker_cap(cpus + 50, 1, "--workers")
+    assert n == cpus and note == f"--workers {cpus + 50} lowered to {cpus} ({cpus} CPUs available)"
+    assert perf.worker_cap(1, 1, "--workers") == (1, None)
+    mem = perf.available_memory()
+    assert mem is not None and mem > 0
+    n, note = perf.worker_cap(cpus, mem, "--parallel")  # room for one worker only
+    assert n == 1 and (cpus == 1 and note is None or "GiB of memory free" in note)
+    r = _mmds("collect", "--env", "dmc:cartpole-balance", "--episodes", "2", "--max-steps", "3", "--size", "16",
+              "--modalities", "state", "--workers", "512", "--out", tmp_path / "d")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"note: --workers 512 lowered to {min(cpus, 512)}" in r.stderr, r.stderr

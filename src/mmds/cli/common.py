@@ -85,6 +85,11 @@ def warn(warnings: list[str]) -> None:
         console.print(f"[bold yellow]warning:[/] {escape(w)}")
 
 
+def note(notes: list[str]) -> None:
+    for n in notes:
+        console.print(f"[bold]note:[/] {escape(n)}")
+
+
 def spread_text(fs: dict) -> str:
     """The pretraining summary's feature-spread figures in one line (red when collapsed)."""
     colour = "red" if fs["collapsed"] or fs["offset_dominated"] else "green"

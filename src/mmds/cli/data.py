@@ -9,7 +9,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from mmds.cli.app import app
-from mmds.cli.common import ConfigFileOpt, ConfigOpt, JsonOpt, console, emit, out
+from mmds.cli.common import ConfigFileOpt, ConfigOpt, JsonOpt, console, emit, note, out
 from mmds.cli.options import command
 from mmds.cli.progress import LazyBar
 from mmds.record.config import CollectConfig
@@ -30,6 +30,7 @@ def collect_(cfg: CollectConfig, config: ConfigFileOpt = "", as_json: JsonOpt = 
               f"-> {', '.join(summary['formats'])}" + (f" (on {summary['ray_nodes']} Ray nodes)"
                                                        if summary.get("ray_nodes") else ""))
     out.print(f"dataset: {summary['out']}")
+    note(summary.get("notes", []))
 
 
 @app.command()

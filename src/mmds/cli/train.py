@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 
 from mmds.cli.app import app
-from mmds.cli.common import ConfigFileOpt, ConfigOpt, JsonOpt, console, emit, out, spread_text, warn
+from mmds.cli.common import ConfigFileOpt, ConfigOpt, JsonOpt, console, emit, note, out, spread_text, warn
 from mmds.cli.options import command
 from mmds.cli.progress import LazyBar
 from mmds.errors import MmdsError
@@ -87,6 +87,7 @@ def eval_(cfg: EvalConfig, config: ConfigFileOpt = "", as_json: JsonOpt = False)
     out.print(f"run:     {summary['run']}")
     out.print(f"curves:  {summary['run']}/curves.png")
     out.print(f"policy:  {summary['run']}/seed_{summary['seeds'][0]}/policy (mmds collect --policy)")
+    note(summary.get("notes", []))
 
 
 @app.command()

@@ -21,23 +21,32 @@ import sys
 import time
 from pathlib import Path
 
-from mmds import protocols
+from mmds import perf, protocols
 from mmds.config import from_dict, read_saved
 from mmds.errors import MmdsError
 from mmds.finetune.config import EvalConfig, agent_config, check, protocol_deviations, resolved
 from mmds.finetune.observe import resolve
 from mmds.finetune.records import plot_curves, summarise
 
+#: Memory one ``--parallel`` seed process needs (spawned: its own torch, renderer, replay of 100k
+#: 84x84 frames); --parallel is lowered to what the free memory holds at this much each.
+SEED_WORKER_BYTES = 2 * 2**30
+
 
 def evaluate(cfg: EvalConfig, progress=None) -> dict:
     """All seeds of one configuration; returns RUN/summary.json's content."""
     cfg, seeds = prepare_run(cfg)
     t0 = time.perf_counter()
-    if cfg.parallel > 1 and len(seeds) > 1:
-        results = _parallel(cfg, seeds, progress)
+    notes = []
+    workers = min(cfg.parallel, len(seeds))
+    if workers > 1:
+        workers, note = perf.worker_cap(workers, SEED_WORKER_BYTES, "--parallel")
+        notes = [note] if note else []
+    if workers > 1:
+        results = _parallel(cfg, seeds, progress, workers)
     else:
         results = [run_seed(cfg, s, Path(cfg.out) / f"seed_{s}", progress) for s in seeds]
-    return finish_run(cfg, results, time.perf_counter() - t0)
+    return finish_run(cfg, results, time.perf_counter() - t0) | {"notes": notes}
 
 
 def prepare_run(cfg: EvalConfig) -> tuple[EvalConfig, list[int]]:
@@ -95,16 +104,16 @@ def _seed_worker(cfg_dict: dict, seed: int, folder: str, queue) -> dict:
     return run_seed(cfg, seed, Path(folder), progress=queue.put)
 
 
-def _parallel(cfg: EvalConfig, seeds: list[int], progress) -> list[dict]:
+def _parallel(cfg: EvalConfig, seeds: list[int], progress, workers: int) -> list[dict]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     ctx = mp.get_context("spawn")  # no GL context or torch threads inherited
     with ctx.Manager() as manager:
         queue = manager.Queue()
-        with ProcessPoolExecutor(min(cfg.parallel, len(seeds)), mp_context=ctx) as pool:
-            futs = [pool.submit(_seed_worker, cfg.to_dict(), s, str(Path(cfg.out) / f"seed_{s}"), queue)
-                    for s in seeds]
+        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            given = dataclasses.replace(cfg, parallel=workers).to_dict()  # the threads each worker may use
+            futs = [pool.submit(_seed_worker, given, s, str(Path(cfg.out) / f"seed_{s}"), queue) for s in seeds]
             while not all(f.done() for f in futs):
                 try:
                     n = queue.get(timeout=0.2)

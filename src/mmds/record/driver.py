@@ -9,12 +9,13 @@ order (see :mod:`mmds.datasets.layout` for the crash-safe commit).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import sys
 import time
 from pathlib import Path
 
-from mmds import fsio
+from mmds import fsio, perf
 from mmds.cluster import check_fits, connected
 from mmds.config import read_saved
 from mmds.datasets import layout, lerobot_io
@@ -27,6 +28,10 @@ from mmds.record.local_workers import os_error_message, run_parallel, warm_impor
 from mmds.record.ray_actors import run_ray
 from mmds.record.recorder import EpisodeRecorder, dataset_features, make_env
 from mmds.versions import versions
+
+#: Memory a local recording worker needs beyond the parent (forked: the imported libraries are shared;
+#: its renderer, environment and encoders are its own). Measured about 0.4 GiB at 84x84; rounded up.
+WORKER_BYTES = 512 * 2**20
 
 
 # ---- the command ------------------------------------------------------------------------------
@@ -70,6 +75,10 @@ def _software_render_threads() -> None:
 def collect(cfg: CollectConfig, progress=None) -> dict:
     """Record ``cfg.episodes`` episodes into ``cfg.out`` (resuming if asked); returns the summary."""
     cfg = cfg.check().resolved()
+    notes = []
+    if cfg.backend == "local" and cfg.workers > 1:
+        n, note = perf.worker_cap(cfg.workers, WORKER_BYTES, "--workers")
+        cfg, notes = (dataclasses.replace(cfg, workers=n), [note]) if note else (cfg, [])
     _software_render_threads()
     if cfg.backend == "local":
         warm_imports(cfg)  # Ray's workers import for themselves
@@ -79,7 +88,7 @@ def collect(cfg: CollectConfig, progress=None) -> dict:
     make_policy(cfg.policy, probe.action_space, cfg.noise, env=probe)
     try:
         with _ray_connection(cfg), dataset_writer(root, "mmds collect"):
-            return _record(cfg, root, probe, t0, progress)
+            return _record(cfg, root, probe, t0, progress) | {"notes": notes}
     finally:
         probe.close()
 
