@@ -149,7 +149,7 @@ def test_the_loader_refuses_sidecar_events_off_the_sensor_instead_of_wrapping_th
     ev["x"][5] = 0
     write_events(sidecar_path(out, "dvs", 0), [ev[fi == k] for k in range(frames)] + [ev[:1]])  # one frame too many
     shutil.rmtree(out / ".mmds" / "cache")
-    with pytest.raises(MmdsRuntimeError, match=r"the event sidecar's frame indices reach frame"):
+    with pytest.raises(MmdsRuntimeError, match=r"has 241 events, meta/mmds.json declares 240"):
         BatchLoader(load_cache(out), cfg)
 
 

@@ -419,7 +419,8 @@ def test_unwritable_output_folder_is_named(world):
 # ---- 8. a full disk during pull ------------------------------------------------------------------
 def test_pull_onto_a_full_disk(world):
     src = _small_dataset(world / "src")
-    (src / "data" / "big.bin").write_bytes(os.urandom(1 << 20))
+    for i in range(100):  # 150 KB declared (the free-space check passes), but a 4 KiB page each on the tmpfs
+        (src / "data" / f"{i}.bin").write_bytes(os.urandom(1500))
     P.publish(src, str(world / "store"), check=False)
     mnt = world / "small"
     mnt.mkdir()

@@ -19,6 +19,7 @@ nothing that reads as a cache. Works for any LeRobot v3 dataset with video or ar
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -29,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmds.datasets import untrusted as U
 from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.datasets.writelock import shared_build
 from mmds.errors import MmdsError
@@ -39,16 +41,25 @@ CACHE_FORMAT = "mmds-cache/1"
 
 
 def fingerprint(root: Path) -> str:
-    """Hash of the dataset's metadata and the identity (name, size, mtime) of its files."""
+    """Hash of the dataset's metadata and the identity (name, size, mtime) of every file it holds
+    outside ``.mmds`` and ``views`` (parquet, videos wherever ``info.json`` places them, sidecars);
+    links are not followed into folders, and a linked file counts as its target."""
     root = Path(root)
     h = hashlib.sha256()
     for name in ("meta/info.json", "meta/mmds.json"):
         p = root / name
         if p.is_file():
             h.update(name.encode() + p.read_bytes())
-    for p in sorted(list(root.glob("data/*/*.parquet")) + list(root.glob("videos/**/*.mp4"))):
-        st = p.stat()
-        h.update(f"{p.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}".encode())
+    files = []
+    for top, dirs, names in os.walk(root):
+        if Path(top) == root:
+            dirs[:] = [d for d in dirs if d not in (".mmds", "views")]
+        dirs.sort()
+        files += [Path(top) / n for n in names]
+    for p in sorted(files):
+        with contextlib.suppress(OSError):  # a dangling link: nothing to decode
+            st = p.stat()
+            h.update(f"{p.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}".encode())
     return h.hexdigest()[:16]
 
 
@@ -111,10 +122,16 @@ class DecodedCache:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self.meta = json.loads((self.path / "cache.json").read_text())
-        self.arrays = {k: np.load(self.path / f"{_safe(k)}.npy", mmap_mode="r") for k in self.meta["columns"]}
+        self.meta = _check_cache_meta(U.strict_json(self.path / "cache.json"), self.path / "cache.json")
+        try:
+            self.arrays = {k: np.load(self.path / f"{_safe(k)}.npy", mmap_mode="r") for k in self.meta["columns"]}
+        except (OSError, ValueError) as exc:
+            raise U.damaged(self.path, f"an array does not load ({type(exc).__name__}): delete the cache") from None
         self.n_frames = int(self.meta["frames"])
         self.episode_bounds = np.asarray(self.meta["episode_bounds"], np.int64)  # (E, 2) [from, to)
+        short = [k for k, a in self.arrays.items() if a.ndim == 0 or len(a) != self.n_frames]
+        if short:
+            raise U.damaged(self.path, f"{short[0]}.npy does not hold {self.n_frames} frames: delete the cache")
 
     @property
     def image_keys(self) -> list[str]:
@@ -136,6 +153,31 @@ class DecodedCache:
         return self.meta["images"].get(key, {}).get("depth")
 
 
+def _check_cache_meta(meta: object, where: Path) -> dict:
+    """A ``cache.json`` (it may have come with the dataset): what the loader sizes from it bounded."""
+    if not isinstance(meta, dict) or meta.get("format") != CACHE_FORMAT or not U.is_int(meta.get("frames")) \
+            or not isinstance(meta.get("columns"), list) or not isinstance(meta.get("images"), dict) \
+            or not isinstance(meta.get("events", {}), dict):
+        raise U.damaged(where, f"not an {CACHE_FORMAT} description: delete the cache")
+    if not all(isinstance(k, str) and U.FEATURE_KEY.fullmatch(k) for k in meta["columns"]):
+        raise U.damaged(where, "columns are not feature names: delete the cache")
+    for key, im in meta["images"].items():
+        if key not in meta["columns"] or not isinstance(im, dict):
+            raise U.damaged(where, f"images.{key[:60]} is not a cached column: delete the cache")
+        if im.get("depth") is not None:
+            U.depth_max((im["depth"] or {}).get("depth_max") if isinstance(im["depth"], dict) else None, where,
+                        f"images.{key}.depth.depth_max")
+    for key, e in meta["events"].items():
+        if not isinstance(e, dict) or not all(U.is_int(e.get(k)) and 0 < e[k] <= U.MAX_SIDE for k in ("height",
+                                                                                                       "width")):
+            raise U.damaged(where, f"events.{key[:60]} has no sensor size of 1 to {U.MAX_SIDE} px: delete the cache")
+    b = meta.get("episode_bounds")
+    if not isinstance(b, list) or not all(isinstance(r, list) and len(r) == 2 and all(U.is_int(x) for x in r)
+                                          and 0 <= r[0] < r[1] <= meta["frames"] for r in b):
+        raise U.damaged(where, "episode_bounds are not frame ranges: delete the cache")
+    return meta
+
+
 def _safe(key: str) -> str:
     return key.replace("/", "_")
 
@@ -145,26 +187,26 @@ def build_cache(root: str | Path, progress=None) -> Path:
     import pyarrow.parquet as pq
 
     root = Path(root)
-    info = json.loads((root / "meta" / "info.json").read_text())
+    info = U.read_info(root)  # templates inside the dataset, bounded shapes, finite depth ranges
     fp = fingerprint(root)
     final = cache_dir(root) / fp
     tmp = cache_dir(root) / f"{fp}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"  # unique per process
     tmp.mkdir(parents=True)
     try:
-        data = _read_table(pq, sorted(root.glob("data/*/*.parquet")))
-        episodes = _read_table(pq, sorted(root.glob("meta/episodes/*/*.parquet")))
+        data = _read_table(pq, root, "data/*/*.parquet")
+        episodes = _read_table(pq, root, "meta/episodes/*/*.parquet")
         n = data.num_rows
-        order = np.argsort(data.column("index").to_numpy(), kind="stable")
+        order = np.argsort(_column(data, "index", root / "data").to_numpy(), kind="stable")
         columns, images = [], {}
         for key, ft in info["features"].items():
             if ft["dtype"] in ("video", "image", "string"):
                 continue
-            col = data.column(key).combine_chunks()
+            col = _column(data, key, root / "data").combine_chunks()
             arr = _numeric(col)[order]
             np.save(tmp / f"{_safe(key)}.npy", arr)
             columns.append(key)
-        ep_rows = sorted(episodes.to_pylist(), key=lambda e: e["episode_index"])
-        bounds = [[int(e["dataset_from_index"]), int(e["dataset_to_index"])] for e in ep_rows]
+        ep_rows = _episode_rows(episodes, n, root / "meta" / "episodes")
+        bounds = [[e["dataset_from_index"], e["dataset_to_index"]] for e in ep_rows]
         for key, ft in info["features"].items():
             if ft["dtype"] != "video":
                 continue
@@ -184,12 +226,43 @@ def build_cache(root: str | Path, progress=None) -> Path:
     return final
 
 
-def _read_table(pq, paths: list[Path]):
+def _read_table(pq, root: Path, pattern: str):
+    """The parquet files ``root/pattern`` (each resolved inside the dataset) as one table."""
     import pyarrow as pa
 
+    paths = [U.inside(root, str(p.relative_to(root)), root, "a parquet file") for p in sorted(root.glob(pattern))]
     if not paths:
         raise MmdsError("the dataset has no data files: is it empty or still being written?")
-    return pa.concat_tables([pq.read_table(p) for p in paths])
+    try:
+        return pa.concat_tables([pq.read_table(p) for p in paths])
+    except (OSError, pa.ArrowException) as exc:
+        raise U.damaged(root / pattern, f"not readable parquet files of one schema ({type(exc).__name__})") from None
+
+
+def _column(table, name: str, where: Path):
+    if name not in table.column_names:
+        raise U.damaged(where, f"no column {name!r}, which meta/info.json declares")
+    return table.column(name)
+
+
+def _episode_rows(episodes, n: int, where: Path) -> list[dict]:
+    """LeRobot's episode rows, sorted, each checked: indices 0..E-1, rows ``[from, to)`` tiling ``0..n``,
+    ``length = to - from``."""
+    need = ("episode_index", "dataset_from_index", "dataset_to_index", "length")
+    missing = [k for k in need if k not in episodes.column_names]
+    if missing:
+        raise U.damaged(where, f"no column {missing[0]!r}")
+    rows = sorted(episodes.to_pylist(), key=lambda e: e["episode_index"] if U.is_int(e["episode_index"]) else -1)
+    at = 0
+    for i, e in enumerate(rows):
+        if not all(U.is_int(e[k]) for k in need) or e["episode_index"] != i or e["dataset_from_index"] != at \
+                or not at < e["dataset_to_index"] <= n or e["length"] != e["dataset_to_index"] - at:
+            raise U.damaged(where, f"episode row {i} ({', '.join(f'{k} {str(e[k])[:12]}' for k in need)}) does not "
+                                   f"follow the rows before it within the {n} data rows")
+        at = e["dataset_to_index"]
+    if at != n:
+        raise U.damaged(where, f"episodes cover {at} of the {n} data rows")
+    return rows
 
 
 def _numeric(col) -> np.ndarray:
@@ -204,41 +277,42 @@ def _numeric(col) -> np.ndarray:
 
 def _decode_video_feature(root: Path, info: dict, key: str, ft: dict, episodes: list[dict], n: int, out: Path,
                           progress) -> dict:
-    """Decode every frame of video feature ``key`` into ``out/<key>.npy``; returns its cache entry."""
-    import av
+    """Decode every frame of video feature ``key`` into ``out/<key>.npy``; returns its cache entry.
 
+    Streamed: each decoded frame goes straight into the memory-mapped array, so memory stays one
+    frame whatever the file holds. Every frame's size is checked against the declared (H, W) before
+    it is converted, and a file is refused once it holds more than :data:`VIDEO_SLACK` frames beyond
+    those its episodes declare (a tiny hostile MP4 of many large frames is refused at its first
+    frame, or a few frames past the declared count)."""
     h, w, c = ft["shape"]
     vinfo = ft.get("info") or {}
     is_depth = bool(vinfo.get("is_depth_map"))
+    if c != (1 if is_depth else 3):
+        raise U.damaged(root / "meta" / "info.json", f"features.{key}.shape {list(ft['shape'])}: a "
+                        f"{'depth' if is_depth else 'colour'} video has {1 if is_depth else 3} channel(s)")
     dtype = np.uint16 if is_depth else np.uint8
     arr = np.lib.format.open_memmap(out / f"{_safe(key)}.npy", mode="w+", dtype=dtype,
                                     shape=(n, 1 if is_depth else c, h, w))
     by_file: dict[tuple[int, int], list[dict]] = {}
     for e in episodes:
-        by_file.setdefault((e[f"videos/{key}/chunk_index"], e[f"videos/{key}/file_index"]), []).append(e)
+        by_file.setdefault((e.get(f"videos/{key}/chunk_index"), e.get(f"videos/{key}/file_index")), []).append(e)
     fps = info["fps"]
     for (chunk, file), eps in by_file.items():
-        path = root / info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
-        frames, times = [], []
-        with av.open(str(path)) as container:
-            stream = container.streams.video[0]
-            for frame in container.decode(stream):
-                times.append(float(frame.pts * stream.time_base))
-                frames.append(frame.to_ndarray(format="gray12le") if is_depth else frame.to_ndarray(format="rgb24"))
-        times = np.asarray(times)
+        path = U.video_file(root, info, key, chunk, file, root / "meta" / "episodes")
+        want, rows = [], []  # wanted frame times (s) and the cache rows they fill
         for e in eps:
-            start, length = int(e["dataset_from_index"]), int(e["length"])
-            t0 = float(e[f"videos/{key}/from_timestamp"])
-            want = t0 + np.arange(length) / fps
-            idx = np.searchsorted(times, want - 0.5 / fps)
-            if len(times) == 0 or idx.max() >= len(times) or np.abs(times[idx] - want).max() > 0.5 / fps:
-                raise MmdsError(f"{path}: video frames do not cover episode {e['episode_index']} "
-                                "(the dataset is damaged: run `mmds validate`)")
-            for j, i in enumerate(idx):
-                img = frames[i]
-                arr[start + j] = img[None] if is_depth else img.transpose(2, 0, 1)
-            if progress:
-                progress(length)
+            t0 = e.get(f"videos/{key}/from_timestamp")
+            if not U.is_number(t0) or t0 < 0:
+                raise U.damaged(root / "meta" / "episodes", f"episode {e['episode_index']}: "
+                                f"videos/{key}/from_timestamp {str(t0)[:20]} is not a time")
+            want.append(t0 + np.arange(e["length"]) / fps)
+            rows.append(e["dataset_from_index"] + np.arange(e["length"]))
+        want, rows = np.concatenate(want), np.concatenate(rows)
+        order = np.argsort(want, kind="stable")
+        want, rows = want[order], rows[order]
+        _stream_frames(path, want, rows, arr, (h, w), is_depth, fps, eps)
+        if progress:
+            progress(len(want))
     arr.flush()
     entry: dict = {"shape": list(arr.shape[1:]), "dtype": str(np.dtype(dtype))}
     if is_depth:
@@ -249,22 +323,76 @@ def _decode_video_feature(root: Path, info: dict, key: str, ft: dict, episodes: 
     return entry
 
 
+VIDEO_SLACK = 2  # frames a video file may hold beyond those its episodes declare
+
+
+def _stream_frames(path: Path, want: np.ndarray, rows: np.ndarray, arr: np.ndarray, size: tuple[int, int],
+                   is_depth: bool, fps: float, eps: list[dict]) -> None:
+    """Decode ``path`` frame by frame into ``arr[rows[k]]``: wanted time ``want[k]`` (s, sorted) takes the
+    first frame at or after ``want[k] - 0.5 / fps``, which must lie within half a frame of it."""
+    import av
+
+    tol, k, decoded, limit = 0.5 / fps, 0, 0, len(want) + VIDEO_SLACK
+    uncovered = MmdsError(f"{path}: video frames do not cover episodes {[e['episode_index'] for e in eps][:8]} "
+                          "(the dataset is damaged: run `mmds validate`)")
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            for frame in container.decode(stream):
+                decoded += 1
+                if decoded > limit:
+                    raise U.damaged(path, f"holds more than {limit} frames, its episodes declare {len(want)}")
+                if (frame.height, frame.width) != size:
+                    raise U.damaged(path, f"frame {decoded - 1} is {frame.width}x{frame.height} px, meta/info.json "
+                                          f"declares {size[1]}x{size[0]}")
+                if frame.pts is None:
+                    raise U.damaged(path, f"frame {decoded - 1} has no time stamp")
+                t = float(frame.pts * stream.time_base)
+                take = k
+                while take < len(want) and want[take] - tol <= t:
+                    take += 1
+                if take == k:
+                    continue
+                if np.abs(want[k:take] - t).max() > tol:
+                    raise uncovered
+                img = frame.to_ndarray(format="gray12le") if is_depth else frame.to_ndarray(format="rgb24")
+                arr[rows[k:take]] = img[None] if is_depth else img.transpose(2, 0, 1)
+                k = take
+    except (av.FFmpegError, IndexError) as exc:  # not a video, truncated, no video stream
+        raise U.damaged(path, f"not a readable video ({type(exc).__name__}: {str(exc)[:80]})") from None
+    if k < len(want):
+        raise uncovered
+
+
 def _cache_events(root: Path, episodes: list[dict], n: int, out: Path) -> dict:
-    """Raw events of every camera in the sidecar -> one frame-sorted array + per-frame offsets."""
-    mm_path = root / "meta" / "mmds.json"
-    if not mm_path.is_file():
+    """Raw events of every camera in the sidecar -> one frame-sorted array + per-frame offsets. Each
+    sidecar is checked (row count as declared, frame indices within its episode) before it sizes anything."""
+    from mmds.datasets import layout
+
+    mm = layout.read_mmds_json(root)  # strict JSON, typed and bounded
+    if mm is None:
         return {}
-    mm = json.loads(mm_path.read_text())
-    cams = {c["name"]: c for c in mm.get("spec", {}).get("cameras", [])}
-    names = sorted({c for e in mm.get("episodes", []) for c in e.get("event_cameras", [])})
+    cams = {c["name"]: c for c in mm["spec"].get("cameras", [])}
+    records = mm["episodes"]
+    names = sorted({c for e in records for c in e.get("event_cameras", [])})
+    where = layout.mmds_json_path(root)
+    if len(records) != len(episodes):
+        raise U.damaged(where, f"lists {len(records)} episodes, the LeRobot dataset has {len(episodes)}")
     entries = {}
     for cam in names:
+        if cam not in cams:
+            raise U.damaged(where, f"event camera {cam[:40]!r} is not among spec.cameras")
         parts, frames = [], []
-        for e in episodes:
+        for e, rec in zip(episodes, records, strict=True):
             path = sidecar_path(root, cam, int(e["episode_index"]))
+            if cam not in rec.get("event_cameras", []):
+                continue
             if not path.is_file():
                 raise MmdsError(f"{path} is missing: the event sidecar is incomplete (run `mmds validate`)")
-            ev, fi = read_events(path)
+            if rec["frames"] != e["length"]:
+                raise U.damaged(where, f"episode {rec['episode_index']} has {rec['frames']} frames, LeRobot "
+                                       f"{e['length']}")
+            ev, fi = read_events(path, frames=e["length"], count=rec.get("events", {}).get(cam))
             parts.append(ev)
             frames.append(fi.astype(np.int64) + int(e["dataset_from_index"]))
         ev = np.concatenate(parts) if parts else np.zeros(0, EVENT_DTYPE)

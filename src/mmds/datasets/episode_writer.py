@@ -14,9 +14,10 @@ episode). This writer keeps lerobot's own pieces where they are cheap and replac
   scale with cores);
 * the data parquet with pyarrow straight from stacked numpy columns, in the Arrow schema of
   lerobot's ``get_hf_features_from_features`` (so the Hugging Face feature metadata is the same);
-* episode stats with lerobot's ``compute_episode_stats`` (numeric columns) and ``get_feature_stats``
-  over every frame (videos): the statistics of lerobot's streaming encoder, with exact quantiles
-  where it estimates them from histograms.
+* episode stats with lerobot's ``compute_episode_stats`` (numeric columns) and, for videos, the
+  statistics of lerobot's streaming encoder computed as the frames arrive (:class:`VideoStats`:
+  no frame is kept), with exact quantiles where it estimates them from histograms (8-bit video
+  always; depth while it has at most 2^18 distinct values, else within 2^-11 relative).
 
 ``tests/test_episode_writer.py`` checks that data, decoded videos, ``info.json`` and episode
 metadata equal what ``LeRobotDataset``'s own API writes (videos decoded) for the same frames;
@@ -109,7 +110,7 @@ class FastEpisodeDataset:
         self.depth_keys = set(self.meta.depth_keys)
         self.columns: dict[str, list] = {k: [] for k, ft in self.meta.features.items()
                                          if ft["dtype"] != "video" and k not in _AUTO}
-        self.stats_frames: dict[str, list[np.ndarray]] = {k: [] for k in self.video_keys}
+        self.stats = {k: VideoStats() for k in self.video_keys}  # streamed: memory does not grow with frames
         self.videos: dict[str, _VideoEncoder] = {}
         self.tasks: list[str] = []
         self.frames = 0
@@ -124,7 +125,7 @@ class FastEpisodeDataset:
         for key in self.video_keys:
             image = np.asarray(frame[key])
             self.videos[key].put(image)
-            self.stats_frames[key].append(image)
+            self.stats[key].add(image)
         self.frames += 1
 
     def _start(self, frame: dict) -> None:
@@ -164,7 +165,7 @@ class FastEpisodeDataset:
         ep_meta = {"data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": 0, "dataset_to_index": n}
         for key in self.video_keys:
             self.videos[key].finish()
-            ep_stats[key] = video_stats(self.stats_frames[key], depth=key in self.depth_keys)
+            ep_stats[key] = self.stats[key].result(depth=key in self.depth_keys)
             ep_meta.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
                             f"videos/{key}/from_timestamp": 0.0,
                             f"videos/{key}/to_timestamp": get_video_duration_in_s(self.root / _video_file(key))})
@@ -212,39 +213,152 @@ def _arrow_table(columns: dict[str, np.ndarray], features: dict):
 
 def video_stats(frames: list[np.ndarray], depth: bool) -> dict:
     """Per-channel stats of every frame, as lerobot's streaming encoder defines them (``count`` =
-    pixels, RGB divided by 255, shapes (C, 1, 1)), with exact quantiles (numpy's linear
-    interpolation) where it estimates them from histograms. 8-bit frames go through a 256-bin
-    histogram per channel, which gives every statistic exactly and ~20x faster than reductions."""
-    from lerobot.datasets.compute_stats import DEFAULT_QUANTILES
-
-    x = np.stack(frames)  # (N, H, W, C)
-    channels = [np.ascontiguousarray(x[..., c]).ravel() for c in range(x.shape[-1])]
-    rows = [_hist_stats(c, DEFAULT_QUANTILES) if c.dtype == np.uint8 else _plain_stats(c, DEFAULT_QUANTILES)
-            for c in channels]
-    factor = 1.0 if depth else 255.0
-    out = {k: np.array([r[k] for r in rows], np.float64).reshape(-1, 1, 1) / factor for k in rows[0]}
-    out["count"] = np.array([channels[0].size])
-    return out
+    pixels, RGB divided by 255, shapes (C, 1, 1)): :class:`VideoStats` fed every frame."""
+    acc = VideoStats()
+    for f in frames:
+        acc.add(f)
+    return acc.result(depth)
 
 
-def _plain_stats(v: np.ndarray, quantiles: list[float]) -> dict:
-    v64 = v.astype(np.float64)
-    stats = {"min": v64.min(), "max": v64.max(), "mean": v64.mean(), "std": v64.std()}
-    stats.update({f"q{int(round(q * 100)):02d}": x for q, x in zip(quantiles, np.quantile(v64, quantiles))})
-    return stats
+class VideoStats:
+    """Running per-channel stats of a video's frames, in memory that does not grow with the count.
+
+    8-bit frames: a 256-bin histogram per channel, which gives every statistic exactly (numpy's
+    linear-interpolation quantiles). Other dtypes (depth in metres): min / max exact, mean and std
+    by Chan's pairwise merge of per-frame float64 moments (equal to a whole-episode reduction to
+    ~1e-12 relative), quantiles exact from a table of (value, count) while the episode has at most
+    :data:`EXACT_VALUES` distinct values per channel (16-bit depth: at most 65,536), else from a
+    2^20-bin histogram of the values' float32 bit patterns: within 2^-11 of the value, relative.
+    A NaN anywhere makes every statistic of its channel NaN, as numpy's reductions do."""
+
+    def __init__(self) -> None:
+        self.channels: list[_ChannelStats] | None = None
+        self.pixels = 0  # per channel
+
+    def add(self, frame: np.ndarray) -> None:
+        """One frame, (H, W, C)."""
+        frame = np.asarray(frame)
+        if self.channels is None:
+            self.channels = [_ChannelStats(frame.dtype == np.uint8) for _ in range(frame.shape[-1])]
+        for c, acc in enumerate(self.channels):
+            acc.add(np.ascontiguousarray(frame[..., c]).ravel())
+        self.pixels += frame[..., 0].size
+
+    def result(self, depth: bool) -> dict:
+        """lerobot's per-video stats dict: min, max, mean, std, q01..q99 as (C, 1, 1), count (1,)."""
+        from lerobot.datasets.compute_stats import DEFAULT_QUANTILES
+
+        if not self.channels:
+            raise ValueError("no frames")
+        rows = [c.result(DEFAULT_QUANTILES) for c in self.channels]
+        factor = 1.0 if depth else 255.0
+        out = {k: np.array([r[k] for r in rows], np.float64).reshape(-1, 1, 1) / factor for k in rows[0]}
+        out["count"] = np.array([self.pixels])
+        return out
 
 
-def _hist_stats(v: np.ndarray, quantiles: list[float]) -> dict:
-    counts = np.bincount(v, minlength=256).astype(np.float64)
-    values = np.arange(256, dtype=np.float64)
+EXACT_VALUES = 1 << 18  # distinct values per channel kept exactly (2 x 2 MiB) before the histogram
+_HIST_SHIFT = 12  # float32 key bits dropped per histogram bin: 2^20 bins, 2^11 per binade
+
+
+class _ChannelStats:
+    """One channel's running stats (see :class:`VideoStats`)."""
+
+    def __init__(self, uint8: bool):
+        self.uint8 = uint8
+        self.counts = np.zeros(256, np.int64) if uint8 else None  # 8-bit: the histogram
+        self.n, self.mean, self.m2 = 0, 0.0, 0.0  # float64 moments (other dtypes)
+        self.lo, self.hi, self.nan = np.inf, -np.inf, False
+        self.values: np.ndarray | None = np.zeros(0)  # sorted distinct values (exact quantiles) ...
+        self.value_counts = np.zeros(0, np.int64)
+        self.hist: np.ndarray | None = None  # ... or, past EXACT_VALUES, the bit-pattern histogram
+
+    def add(self, v: np.ndarray) -> None:
+        if self.uint8:
+            if v.dtype != np.uint8:
+                raise ValueError(f"a video's frames change dtype (uint8, then {v.dtype})")
+            self.counts += np.bincount(v, minlength=256)
+            return
+        if v.size == 0:
+            return
+        v64 = v.astype(np.float64)
+        finite = v64[~np.isnan(v64)]
+        self.nan = self.nan or finite.size < v64.size
+        if finite.size == 0:
+            return
+        m, n = finite.mean(), finite.size
+        m2 = float(((finite - m) ** 2).sum())
+        delta, total = m - self.mean, self.n + n
+        self.mean += delta * n / total
+        self.m2 += m2 + delta * delta * self.n * n / total
+        self.n = total
+        self.lo, self.hi = min(self.lo, finite.min()), max(self.hi, finite.max())
+        self._add_quantile_values(finite)
+
+    def _add_quantile_values(self, v: np.ndarray) -> None:
+        if self.hist is None:
+            u, c = np.unique(v, return_counts=True)
+            allv, inv = np.unique(np.concatenate([self.values, u]), return_inverse=True)
+            cnt = np.zeros(len(allv), np.int64)
+            np.add.at(cnt, inv, np.concatenate([self.value_counts, c]))
+            self.values, self.value_counts = allv, cnt
+            if len(allv) <= EXACT_VALUES:
+                return
+            v, weights = allv, cnt  # too many distinct values: move them into the histogram
+            self.values = None
+            self.hist = np.zeros(1 << (32 - _HIST_SHIFT), np.int64)
+        else:
+            weights = None
+        bins = _float_key(v) >> _HIST_SHIFT
+        self.hist += np.bincount(bins, weights=weights, minlength=len(self.hist)).astype(np.int64)
+
+    def result(self, quantiles: list[float]) -> dict:
+        if self.uint8:
+            return _hist_stats(self.counts, np.arange(256, dtype=np.float64), quantiles)
+        names = ["min", "max", "mean", "std"] + [_qname(q) for q in quantiles]
+        if self.nan or self.n == 0:
+            return dict.fromkeys(names, np.nan)
+        stats = {"min": self.lo, "max": self.hi, "mean": self.mean, "std": np.sqrt(self.m2 / self.n)}
+        if self.hist is None:
+            stats.update(_hist_stats(self.value_counts, self.values, quantiles, moments=False))
+            return stats
+        at = np.flatnonzero(self.hist)
+        mid = np.clip(_key_float((at.astype(np.uint32) << _HIST_SHIFT) | (1 << (_HIST_SHIFT - 1))), self.lo, self.hi)
+        stats.update(_hist_stats(self.hist[at], mid, quantiles, moments=False))
+        return stats
+
+
+def _float_key(v: np.ndarray) -> np.ndarray:
+    """Order-preserving uint32 keys of ``v`` as float32 (negative: all bits flipped; else the sign bit set)."""
+    bits = np.ascontiguousarray(v, np.float32).view(np.uint32)
+    return np.where(bits >> 31, ~bits, bits | np.uint32(0x80000000)).astype(np.int64)
+
+
+def _key_float(key: np.ndarray) -> np.ndarray:
+    """The float64 value of order-preserving float32 keys (:func:`_float_key`'s inverse)."""
+    key = key.astype(np.uint32)
+    bits = np.where(key >> 31, key & np.uint32(0x7FFFFFFF), ~key).astype(np.uint32)
+    return bits.view(np.float32).astype(np.float64)
+
+
+def _qname(q: float) -> str:
+    return f"q{int(round(q * 100)):02d}"
+
+
+def _hist_stats(counts: np.ndarray, values: np.ndarray, quantiles: list[float], moments: bool = True) -> dict:
+    """Stats of a sample given as sorted distinct ``values`` with their ``counts``; ``moments``
+    False: the quantiles only."""
+    counts = counts.astype(np.float64)
     n = counts.sum()
-    mean = (counts * values).sum() / n
-    nonzero = np.flatnonzero(counts)
-    stats = {"min": values[nonzero[0]], "max": values[nonzero[-1]], "mean": mean,
-             "std": np.sqrt((counts * (values - mean) ** 2).sum() / n)}
+    stats = {}
+    if moments:
+        mean = (counts * values).sum() / n
+        nonzero = np.flatnonzero(counts)
+        stats = {"min": values[nonzero[0]], "max": values[nonzero[-1]], "mean": mean,
+                 "std": np.sqrt((counts * (values - mean) ** 2).sum() / n)}
     cum = np.cumsum(counts)
     for q in quantiles:  # the sorted sample's values at floor/ceil of q (n - 1), interpolated
         pos = q * (n - 1)
         lo, hi = np.searchsorted(cum, [np.floor(pos), np.ceil(pos)], side="right")
-        stats[f"q{int(round(q * 100)):02d}"] = values[lo] + (values[hi] - values[lo]) * (pos - np.floor(pos))
+        stats[_qname(q)] = values[lo] + (values[hi] - values[lo]) * (pos - np.floor(pos))
     return stats

@@ -33,9 +33,9 @@ def dataset_info(root: str | Path) -> dict:
         "episodes": len(episodes), "frames": sum(e["frames"] for e in episodes),
         "events": sum(sum(e.get("events", {}).values()) for e in episodes),
         "bytes": sum(parts.values()), "bytes_by_part": parts,
-        "streams": [{k: s[k] for k in ("key", "modality", "shape", "dtype", "unit", "camera")}
-                    for s in spec["streams"]],
-        "cameras": spec["cameras"], "policy": meta.get("policy"), "seed": meta.get("config", {}).get("seed"),
+        "streams": [{k: s.get(k) for k in ("key", "modality", "shape", "dtype", "unit", "camera")}
+                    for s in spec.get("streams", [])],
+        "cameras": spec.get("cameras", []), "policy": meta.get("policy"), "seed": meta.get("config", {}).get("seed"),
         "unmerged_episodes": list(layout.finished_staged(root)),
         "lerobot_video_backend": lerobot_video_backend(),
         "spec": spec,

@@ -38,8 +38,9 @@ from pathlib import Path
 from mmds.datasets import fast_merge
 from mmds.datasets.meta import DATASET_FORMAT, parse_meta
 from mmds.datasets.sidecar import sidecar_path
+from mmds.datasets.untrusted import json_bytes, strict_json
 from mmds.errors import MmdsRuntimeError
-from mmds.fsio import dir_size, fsync_tree, own_dir, publish_folder, write_json_atomic
+from mmds.fsio import dir_size, fsync_tree, own_dir, publish_folder, write_bytes_atomic, write_json_atomic
 
 LEROBOT_DIRS = ("data", "videos", "images")
 
@@ -131,13 +132,15 @@ def read_mmds_json(root: Path) -> dict | None:
     p = mmds_json_path(root)
     if not p.is_file():
         return None
-    try:
-        data = json.loads(p.read_bytes())
-    except (OSError, ValueError, RecursionError) as exc:
-        raise MmdsRuntimeError(f"{p}: not readable JSON ({type(exc).__name__}): the dataset's metadata is damaged "
-                               "(restore it, or pull the dataset again)") from None
+    data = strict_json(p)  # NaN / Infinity, bad bytes, deep nesting: one line
     parse_meta(data, str(p))
     return data
+
+
+def write_mmds_json(path: Path, meta: dict) -> None:
+    """Write ``meta/mmds.json`` atomically as strictly valid JSON (a non-finite number, such as a
+    noise-free sensor's ``full_well``, is written as null: no bare ``NaN`` / ``Infinity``)."""
+    write_bytes_atomic(path, json_bytes(meta))
 
 
 def committed_episodes(root: Path) -> list[dict]:
@@ -212,12 +215,12 @@ def commit(root: Path, meta: dict, has_lerobot: bool, upto: int | None = None) -
     if has_lerobot:
         merge = state_dir(root) / "merge.tmp"
         fast_merge.merge_episodes(root if episodes else None, [staged[i] / "lerobot" for i in new], merge)
-        write_json_atomic(merge / "meta" / "mmds.json", full_meta)
+        write_mmds_json(merge / "meta" / "mmds.json", full_meta)
         fsync_tree(merge)
         write_json_atomic(state_dir(root) / "swap.json", {"new": str(merge.resolve())})
         roll_forward(root)
     else:
-        write_json_atomic(mmds_json_path(root), full_meta)
+        write_mmds_json(mmds_json_path(root), full_meta)
     for i in new:
         shutil.rmtree(staged[i], ignore_errors=True)
     return new

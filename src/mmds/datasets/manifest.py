@@ -8,8 +8,10 @@ downloads anything: every file name is a relative POSIX name that stays inside t
 absolute name, ``..``, backslash, empty component, control character, nothing under the local
 state folder ``.mmds/`` and not the manifest itself), every ``sha256`` is 64 lowercase hex digits
 (the object path is built from it), every ``size`` a non-negative int below :data:`MAX_FILE_BYTES`,
-and ``bytes`` and ``fingerprint`` agree with the files. :func:`prune` then makes a download folder
-hold exactly the listed files (regular files only: symlinks and anything unlisted are deleted).
+and ``bytes`` and ``fingerprint`` agree with the files. The manifest is read with a bound
+(:data:`MAX_MANIFEST_BYTES`) before it is parsed and lists at most :data:`MAX_FILES` entries
+(``publish`` refuses a bigger dataset). :func:`prune` then makes a download folder hold exactly
+the listed files (regular files only: symlinks and anything unlisted are deleted).
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ MANIFEST = "mmds-manifest.json"
 FORMAT = "mmds-publish/1"
 LOCAL_STATE = ".mmds"
 MAX_FILE_BYTES = 1 << 40  # 1 TiB per file
-MAX_MANIFEST_BYTES = 512 << 20  # ~3M files
+MAX_FILES = 100_000  # entries per manifest: a folder-store pull of that many takes ~1.5-2 min (9-13 s / 10k)
+MAX_MANIFEST_BYTES = 64 << 20  # 64 MiB: MAX_FILES entries of ~670 bytes each (a typical one is ~150)
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _BAD_CATEGORIES = {"Cc", "Cf", "Cs", "Zl", "Zp"}  # control, format, surrogate, line / paragraph separators
 _CHUNK = 1 << 20
@@ -128,7 +131,11 @@ def build_manifest(root: str | Path) -> dict:
         cache = {}
     cache = cache if isinstance(cache, dict) else {}
     files, new_cache = {}, {}
-    for p in local_files(root):
+    paths = local_files(root)
+    if len(paths) > MAX_FILES:
+        raise MmdsError(f"cannot publish {root}: it has {len(paths)} files, more than the {MAX_FILES} `mmds pull` "
+                        "takes: split it into several datasets (or merge small files)")
+    for p in paths:
         rel = p.relative_to(root).as_posix()
         st = p.stat()
         key = [st.st_size, st.st_mtime_ns]
@@ -224,6 +231,9 @@ def check(man: object, where: str) -> dict:
     files = man.get("files")
     if not isinstance(files, dict):
         raise bad(f"'files' is {type(files).__name__}, expected an object of name -> {{size, sha256}}")
+    if len(files) > MAX_FILES:  # before any per-entry work
+        raise MmdsRuntimeError(f"{where} lists {len(files)} files, more than the {MAX_FILES} `mmds pull` takes: "
+                               "nothing was pulled (a damaged or hostile store, or a dataset to split into parts)")
     dirs: set[str] = set()
     total = 0
     for name, f in files.items():

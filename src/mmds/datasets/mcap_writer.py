@@ -40,6 +40,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from mmds.datasets.untrusted import finite
 from mmds.spec import CameraSpec
 
 DVS_EVENT_MSG = "uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nbool polarity\n"
@@ -291,7 +292,9 @@ class EpisodeMcapWriter:
 
     def close(self) -> int:
         """Finish the file (summary, metadata) and rename it into place; returns its size in bytes."""
-        meta = {k: v if isinstance(v, str) else json.dumps(v) for k, v in self.metadata.items()}
+        # strict JSON: a non-finite number (a noise-free sensor's full_well) is written as null
+        meta = {k: v if isinstance(v, str) else json.dumps(finite(v), allow_nan=False)
+                for k, v in self.metadata.items()}
         meta["frames"] = str(self.frames)
         self._w.add_metadata("mmds.episode", meta)
         self._w.finish()

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from mmds.config import from_dict, opt
+from mmds.datasets.untrusted import MAX_EVENTS, check_spec
 from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.kinds import JSON_BOOL, JSON_INT, JSON_STRS, PLAIN
 
@@ -43,7 +44,7 @@ class EpisodeRecord:
         if not isinstance(self.events, dict):
             raise MmdsError(f"episode {self.episode_index}: events must be a mapping of camera to count")
         for cam, n in self.events.items():
-            if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_EVENTS:
                 raise MmdsError(f"episode {self.episode_index}: events.{cam} must be a count, got {n!r}")
         return self
 
@@ -75,6 +76,7 @@ class DatasetMeta:
             raise MmdsError(f"spec.fps must be a frame rate in Hz, got {fps!r}")
         if not isinstance(self.spec.get("streams", []), list):
             raise MmdsError("spec.streams must be a list")
+        check_spec(self.spec)  # what info / view / cache / the loader read from it, bounded
         for i, e in enumerate(self.episodes):
             e.check()
             if e.episode_index != i:

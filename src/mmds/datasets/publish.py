@@ -11,8 +11,9 @@ on file systems a temporary file renamed). So a reader sees either no dataset or
 publishing again uploads only objects the store lacks (changed files); an interrupted publish
 resumes by skipping what is there (an object appears only when whole); and two publishers to one
 URL cannot mix files: each uploads immutable objects and a self-consistent manifest, the last
-manifest wins. ``pull`` downloads into ``DIR.partial``, checks every sha256 and size, refuses
-(and deletes) a mismatching file, and renames to ``DIR`` only when all of them match.
+manifest wins. ``pull`` downloads into ``DIR.partial``, each object read only up to the size its
+manifest entry declares and hashed while it is copied (:mod:`mmds.datasets.fetch`), refuses (and
+deletes) a mismatching file as soon as it differs, and renames to ``DIR`` only when all match.
 
 The store is shared, so ``pull`` trusts nothing in it: the manifest is checked whole before any
 download (:mod:`mmds.datasets.manifest`: names stay inside the dataset and out of ``.mmds/``, sha256
@@ -37,6 +38,7 @@ import uuid
 from pathlib import Path
 
 from mmds.datasets import manifest as mf
+from mmds.datasets.fetch import ObjectMismatch, check_free_space, fetch_object
 from mmds.datasets.hub import publish_hub, pull_hub
 from mmds.datasets.manifest import MANIFEST, build_manifest, sha256_file
 from mmds.datasets.store_errors import first_line, local_error, safe_url, scrub, secrets_of
@@ -221,12 +223,13 @@ def _pull_locked(url: str, dst: Path, storage_options: dict | None, progress) ->
     part = dst.with_name(dst.name + ".partial")
     t0 = time.perf_counter()
     try:
-        if url.startswith("hf://"):
+        hub = url.startswith("hf://")
+        if hub:
             man = pull_hub(url, part, dst)
         else:
             man = read_manifest(url, storage_options)  # all of it checked before anything is downloaded
             _download(url, storage_options, man, part, dst, progress)
-        _verify(part, man, url)
+        _verify(part, man, url, rehash=hub)  # fsspec stores: hashed while copied
         if dst.exists():
             dst.rmdir()
         part.replace(dst)
@@ -241,27 +244,35 @@ def _pull_locked(url: str, dst: Path, storage_options: dict | None, progress) ->
 
 
 def _download(url: str, storage_options: dict | None, man: dict, part: Path, dst: Path, progress) -> None:
-    """Every listed object into ``part`` (kept: verified files of an earlier, interrupted pull)."""
+    """Every listed object into ``part`` (kept: verified files of an earlier, interrupted pull), each
+    read up to its declared size only and hashed while copied (:func:`mmds.datasets.fetch.fetch_object`),
+    so ``part`` only ever holds verified files; the free space is checked first."""
     fs, root = open_store(url, storage_options)
+    local = _is_local(fs)
     if part.is_symlink():
         raise MmdsRuntimeError(f"{part} is a symlink: remove it and pull again")
     if part.exists():
         mf.prune(part, man["files"])  # only listed regular files stay (no symlinks, no .mmds/)
+    check_free_space(part, sum(f["size"] for rel, f in man["files"].items() if not _sized(part / rel, f)), dst)
     folders: set[Path] = set()
     try:
         for rel, f in man["files"].items():
             target = part / rel
-            if target.is_file() and not target.is_symlink() and target.stat().st_size == f["size"] \
-                    and sha256_file(target) == f["sha256"]:
+            if _sized(target, f) and sha256_file(target) == f["sha256"]:
                 continue  # an earlier, interrupted pull got it
             target.parent.mkdir(parents=True, exist_ok=True)
             if not mf.inside(part, target):
                 raise MmdsRuntimeError(f"{mf.show(rel)} would be written outside {part}: refusing it")
             tmp = target.with_name(f"{target.name}.{uuid.uuid4().hex[:8]}.tmp")
+            obj = _object(root, f["sha256"])
             try:
-                fs.get_file(_object(root, f["sha256"]), str(tmp))
-                mf.fsync(tmp)
+                fetch_object(fs, obj, tmp, f["size"], f["sha256"], local)
                 tmp.replace(target)
+            except ObjectMismatch as why:
+                raise MmdsRuntimeError(f"{safe_url(url)}: {rel} does not match the manifest: its object "
+                                       f"{OBJECTS}/{f['sha256'][:2]}/{f['sha256']} {why}: the store was changed "
+                                       f"after publishing (or is hostile); nothing was written to {dst}: ask the "
+                                       "publisher to publish again") from None
             finally:
                 tmp.unlink(missing_ok=True)  # a failed download leaves no half file
             folders.update(p for p in target.parents if p == part or part in p.parents)
@@ -272,22 +283,29 @@ def _download(url: str, storage_options: dict | None, man: dict, part: Path, dst
     except MmdsError:
         raise
     except Exception as exc:  # noqa: BLE001
-        local = local_error(exc, part, dst)
-        if local is not None:
-            raise local from None
+        local_exc = local_error(exc, part, dst)
+        if local_exc is not None:
+            raise local_exc from None
         if isinstance(exc, FileNotFoundError):
             raise MmdsRuntimeError(f"{safe_url(url)}: an object listed in the manifest is missing: the store is "
                                    "incomplete; publish again from the source") from None
         raise _store_error(exc, url, storage_options) from None
 
 
-def _verify(folder: Path, man: dict, url: str) -> None:
+def _sized(p: Path, f: dict) -> bool:
+    """``p`` is a regular file (not a symlink) of the size the manifest lists."""
+    return p.is_file() and not p.is_symlink() and p.stat().st_size == f["size"]
+
+
+def _verify(folder: Path, man: dict, url: str, rehash: bool = True) -> None:
+    """Every listed file in ``folder`` matches the manifest; ``rehash=False``: sizes only (the files
+    were hashed as they were copied)."""
     for rel, f in man["files"].items():
         p = folder / rel
         if mf.name_problem(rel) or not mf.inside(folder, p):  # never read or delete outside the download folder
             raise MmdsRuntimeError(f"{safe_url(url)}: {mf.show(rel)} is not a name inside the dataset: refusing it")
         regular = p.is_file() and not p.is_symlink()
-        got = sha256_file(p) if regular else None
+        got = (sha256_file(p) if rehash else f["sha256"]) if regular else None
         if got != f["sha256"] or p.stat().st_size != f["size"]:
             if regular:
                 p.unlink()  # never keep a file that does not match

@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from mmds.datasets.untrusted import MAX_EVENTS, damaged
 from mmds.errors import MmdsRuntimeError
 from mmds.sensors.events import EVENT_DTYPE
 
@@ -47,10 +48,39 @@ def write_events(path: Path, per_frame: list[np.ndarray]) -> int:
     return path.stat().st_size
 
 
-def read_events(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(events structured array, frame_index array) of one sidecar file."""
-    t = pq.read_table(path)
-    ev = np.zeros(t.num_rows, EVENT_DTYPE)
+def read_events(path: str | Path, frames: int | None = None, count: int | None = None,
+                sensor: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(events structured array (E,), frame_index array (E,)) of one sidecar file.
+
+    A sidecar from someone else is checked before it sizes anything: its schema, its row count
+    against the declared ``count`` (from the file's footer, before any column is read), its frame
+    indices within ``0..frames-1`` in order, and with ``sensor`` (height, width) px, every event on it.
+    A failure is one :class:`MmdsRuntimeError` line naming the file."""
+    try:
+        pf = pq.ParquetFile(path)
+        fields = {f.name: f.type for f in pf.schema_arrow}
+        rows = pf.metadata.num_rows
+    except (OSError, pa.ArrowException) as exc:
+        raise damaged(path, f"not a readable event sidecar ({type(exc).__name__})") from None
+    if any(fields.get(f.name) != f.type for f in SCHEMA):
+        raise damaged(path, f"columns {', '.join(f'{k} {v}' for k, v in list(fields.items())[:6])} are not "
+                            f"{', '.join(f'{f.name} {f.type}' for f in SCHEMA)}")
+    if count is not None and rows != count:
+        raise damaged(path, f"has {rows} events, meta/mmds.json declares {count}")
+    if rows > MAX_EVENTS:
+        raise damaged(path, f"has {rows} events, more than {MAX_EVENTS}")
+    try:
+        fi = pf.read(columns=["frame_index"]).column("frame_index").to_numpy().astype(np.int64)
+        if frames is not None and rows and (fi.min() < 0 or fi.max() >= frames or np.any(np.diff(fi) < 0)):
+            raise damaged(path, f"frame_index runs from {fi.min()} to {fi.max()}, not in order within the "
+                                f"episode's frames 0..{frames - 1}")
+        t = pf.read(columns=["x", "y", "t_ns", "p"])
+    except (OSError, pa.ArrowException) as exc:
+        raise damaged(path, f"not a readable event sidecar ({type(exc).__name__})") from None
+    ev = np.zeros(rows, EVENT_DTYPE)
     for name in ("x", "y", "t_ns", "p"):
-        ev[name] = t.column(name).to_numpy()
-    return ev, t.column("frame_index").to_numpy()
+        col = t.column(name).to_numpy()
+        if sensor is not None and name in ("x", "y") and rows and col.max() >= sensor[name == "x"]:
+            raise damaged(path, f"{name} reaches {col.max()}, off the {sensor[1]}x{sensor[0]} sensor")
+        ev[name] = col
+    return ev, fi.astype(np.int32)

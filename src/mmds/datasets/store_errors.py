@@ -81,6 +81,7 @@ def local_error(exc: BaseException, part: Path, dst: Path) -> MmdsRuntimeError |
                 if isinstance(exc, PermissionError):
                     return MmdsRuntimeError(f"cannot write to {f}: permission denied: choose a folder you can write "
                                             "to (or fix its permissions)")
-                return MmdsRuntimeError(f"cannot write to {f}: {exc.strerror or type(exc).__name__}")
+                return MmdsRuntimeError(f"cannot write to {f}: {exc.strerror or type(exc).__name__}: fix that, "
+                                        f"then pull again (it resumes from the verified files in {part.name})")
         exc, seen = exc.__cause__ or exc.__context__, seen + 1
     return None

@@ -22,10 +22,12 @@ import numpy as np
 
 from mmds import fsio
 from mmds.datasets import layout, lerobot_io
+from mmds.datasets import untrusted as U
+from mmds.datasets.cache import VIDEO_SLACK
 from mmds.datasets.meta import DATASET_FORMAT
 from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.datasets.writelock import dataset_writer
-from mmds.errors import MmdsRuntimeError
+from mmds.errors import MmdsError, MmdsRuntimeError
 
 
 @dataclass
@@ -88,15 +90,20 @@ def validate(root: str | Path) -> Report:
         if e["episode_index"] != i:
             rep.bad(i, f"listed as episode {e['episode_index']}: episodes must be numbered 0..n-1")
     if "lerobot" in meta.get("formats", []):
-        _check_lerobot(root, meta, rep)
-    _check_sidecars(root, episodes, rep)
+        try:  # before lerobot reads through it: templates inside the dataset, bounded shapes
+            info = U.read_info(root)
+        except MmdsError as exc:
+            rep.bad(None, str(exc))
+        else:
+            _check_lerobot(root, meta, info, rep)
+    _check_sidecars(root, meta, rep)
     if "mcap" in meta.get("formats", []):
         _check_mcap(root, meta, rep)
     _check_orphans(root, episodes, rep)
     return rep
 
 
-def _check_lerobot(root: Path, meta: dict, rep: Report) -> None:
+def _check_lerobot(root: Path, meta: dict, info: dict, rep: Report) -> None:
     episodes = meta["episodes"]
     try:
         ds = lerobot_io.open_dataset(root)
@@ -131,52 +138,69 @@ def _check_lerobot(root: Path, meta: dict, rep: Report) -> None:
         for k in floats:
             if not np.isfinite(np.asarray(cols[int(rows[0]):int(rows[-1]) + 1][k], dtype=np.float64)).all():
                 rep.bad(i, f"{k} has NaN or inf")
-    _check_videos(root, ds, rep)
+    _check_videos(root, ds, info, rep)
 
 
-def _check_videos(root: Path, ds, rep: Report) -> None:
+def _check_videos(root: Path, ds, info: dict, rep: Report) -> None:
     import av
 
     eps = ds.meta.episodes
     for key in ds.meta.video_keys:
         need: dict[Path, int] = {}
         for i in range(ds.meta.total_episodes):
-            path = root / ds.meta.get_video_file_path(i, key)
+            try:
+                path = U.video_file(root, info, key, eps[f"videos/{key}/chunk_index"][i],
+                                    eps[f"videos/{key}/file_index"][i], root / "meta" / "episodes")
+            except (MmdsError, KeyError) as exc:
+                rep.bad(i, f"video of {key}: {exc}")
+                continue
             need[path] = need.get(path, 0) + int(eps["length"][i])
+        h, w = info["features"][key]["shape"][:2]
         for path, n in need.items():
             if not path.is_file():
                 rep.bad(None, f"missing video {path.relative_to(root)}")
                 continue
             try:
                 with av.open(str(path)) as c:
+                    size = (c.streams.video[0].codec_context.height, c.streams.video[0].codec_context.width)
                     frames = sum(1 for _ in c.demux(c.streams.video[0]) if _.size)
             except Exception as exc:  # a truncated or corrupt video
                 rep.bad(None, f"video {path.relative_to(root)} is unreadable ({type(exc).__name__})")
                 continue
+            if size != (h, w):
+                rep.bad(None, f"video {path.relative_to(root)} is {size[1]}x{size[0]} px, meta/info.json declares "
+                              f"{w}x{h}")
             if frames < n:
                 rep.bad(None, f"video {path.relative_to(root)} has {frames} frames, episodes need {n}")
+            elif frames > n + VIDEO_SLACK:
+                rep.bad(None, f"video {path.relative_to(root)} has {frames} frames, its episodes declare {n}")
 
 
-def _check_sidecars(root: Path, episodes: list[dict], rep: Report) -> None:
-    for e in episodes:
+def _check_sidecars(root: Path, meta: dict, rep: Report) -> None:
+    cams = {c["name"]: (c["height"], c["width"]) for c in meta["spec"].get("cameras", [])}
+    for e in meta["episodes"]:
         i = e["episode_index"]
         for cam in e.get("event_cameras", []):
-            p = sidecar_path(root, cam, i)
             try:
-                ev, fi = read_events(p)
-            except Exception as exc:
-                rep.bad(i, f"event sidecar {p.relative_to(root)} is missing or unreadable ({type(exc).__name__})")
+                p = sidecar_path(root, cam, i)
+                if not p.is_file():
+                    raise MmdsRuntimeError(f"event sidecar {p.relative_to(root)} is missing")
+                if cam not in e.get("events", {}):
+                    raise MmdsRuntimeError(f"event sidecar {cam} has no recorded event count")
+                if cam not in cams:
+                    raise MmdsRuntimeError(f"event camera {cam} is not among spec.cameras")
+                ev, fi = read_events(p, frames=e["frames"], count=e["events"][cam], sensor=cams[cam])
+            except MmdsError as exc:
+                rep.bad(i, str(exc))
                 continue
-            if len(ev) != e["events"].get(cam, -1):
-                rep.bad(i, f"event sidecar {cam} has {len(ev)} events, {e['events'].get(cam)} recorded")
-            elif len(ev) and (fi.min() < 0 or fi.max() >= e["frames"] or np.any(np.diff(fi) < 0)):
-                rep.bad(i, f"event sidecar {cam} has frame indices outside 0..{e['frames'] - 1} or out of order")
-            elif len(ev) and (ev["t_ns"].min() < e["t_ns_first"] - 10**10 or ev["t_ns"].max() > e["t_ns_last"]):
+            if len(ev) and (ev["t_ns"].min() < e["t_ns_first"] - 10**10 or ev["t_ns"].max() > e["t_ns_last"]):
                 rep.bad(i, f"event sidecar {cam} has times outside the episode")
 
 
 def _check_mcap(root: Path, meta: dict, rep: Report) -> None:
     from mcap.reader import make_reader
+
+    from mmds.datasets.bounded_io import check_mcap
 
     for e in meta["episodes"]:
         i = e["episode_index"]
@@ -185,6 +209,7 @@ def _check_mcap(root: Path, meta: dict, rep: Report) -> None:
             rep.bad(i, f"missing {p.relative_to(root)}")
             continue
         try:
+            check_mcap(p)  # an untrusted file: its chunks inflate within bounds before mcap reads them
             with open(p, "rb") as fh:
                 reader = make_reader(fh)
                 summary = reader.get_summary()
@@ -194,7 +219,10 @@ def _check_mcap(root: Path, meta: dict, rep: Report) -> None:
                 fh.seek(0)
                 n_read = sum(1 for _ in make_reader(fh).iter_messages())
                 fh.seek(0)
-                has_meta = any(m.name == "mmds.episode" for m in make_reader(fh).iter_metadata())
+                records = [m.metadata for m in make_reader(fh).iter_metadata() if m.name == "mmds.episode"]
+        except MmdsRuntimeError as exc:  # refused by check_mcap
+            rep.bad(i, str(exc).replace(str(p), str(p.relative_to(root)), 1))
+            continue
         except Exception as exc:
             rep.bad(i, f"{p.relative_to(root)} is not a complete MCAP file ({type(exc).__name__}: {str(exc)[:120]})")
             continue
@@ -204,8 +232,40 @@ def _check_mcap(root: Path, meta: dict, rep: Report) -> None:
         short = [t for t, n in counts.items() if t.endswith("image_raw") and n != e["frames"]]
         if short:
             rep.bad(i, f"{p.relative_to(root)}: {short[0]} has {counts[short[0]]} messages for {e['frames']} frames")
-        if not has_meta:
+        if not records:
             rep.bad(i, f"{p.relative_to(root)} lacks its mmds.episode metadata record")
+        for problem in _episode_record_problems(records[0] if records else {}, i):
+            rep.bad(i, f"{p.relative_to(root)}: mmds.episode {problem}")
+
+
+def _episode_record_problems(record: dict, index: int) -> list[str]:
+    """What is wrong with an MCAP file's ``mmds.episode`` record (text values, some of them JSON):
+    ``episode_index`` (this episode's), ``seed`` (whole or null), ``env`` / ``condition`` (text),
+    ``fps`` (a rate in Hz), ``spec`` (a JSON mapping)."""
+    if not record:
+        return []
+    out, kinds = [], {"episode_index": "json", "seed": "json", "env": "text", "condition": "text", "fps": "json",
+                      "spec": "json"}
+    for k, kind in kinds.items():
+        v = record.get(k)
+        if not isinstance(v, str) or len(v) > 1 << 22:
+            out.append(f"{k} is missing")
+            continue
+        if kind == "json":
+            try:
+                v = json.loads(v)
+            except (ValueError, RecursionError):
+                out.append(f"{k} {v[:40]!r} is not JSON")
+                continue
+        if k == "episode_index" and (not U.is_int(v) or v != index):
+            out.append(f"episode_index {str(v)[:20]} is not {index}")
+        elif k == "seed" and v is not None and not U.is_int(v):
+            out.append(f"seed {str(v)[:20]} is not a whole number")
+        elif k == "fps" and (not U.is_number(v) or not 0 < v <= U.MAX_FPS):
+            out.append(f"fps {str(v)[:20]} is not a frame rate in Hz")
+        elif k == "spec" and not isinstance(v, dict):
+            out.append("spec is not a mapping")
+    return out
 
 
 def _check_orphans(root: Path, episodes: list[dict], rep: Report) -> None:
@@ -274,7 +334,7 @@ def _truncate(root: Path, keep: int) -> None:
                 delete_episodes(ds, list(range(keep, ds.meta.total_episodes)), output_dir=new,
                                 repo_id=lerobot_io.REPO_ID)
         meta["episodes"] = meta["episodes"][:keep]
-        fsio.write_json_atomic(new / "meta" / "mmds.json", meta)
+        layout.write_mmds_json(new / "meta" / "mmds.json", meta)
         fsio.write_json_atomic(layout.state_dir(root) / "swap.json", {"new": str(new)})
         layout.roll_forward(root)
         if keep == 0:
@@ -282,4 +342,4 @@ def _truncate(root: Path, keep: int) -> None:
                 shutil.rmtree(root / name, ignore_errors=True)
     else:
         meta["episodes"] = meta["episodes"][:keep]
-        fsio.write_json_atomic(layout.mmds_json_path(root), meta)
+        layout.write_mmds_json(layout.mmds_json_path(root), meta)

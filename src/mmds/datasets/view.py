@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from mmds.datasets import layout, lerobot_io
+from mmds.datasets import untrusted as U
 from mmds.datasets.features import unflatten
 from mmds.datasets.sidecar import read_events, sidecar_path
-from mmds.errors import MmdsError
+from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.sensors.representations import event_frame
 from mmds.spec import StreamSpec
 
@@ -28,16 +29,38 @@ def episode_frames(root: Path, episode: int) -> tuple[list[dict], list[StreamSpe
         raise MmdsError(f"--episode {episode} is out of range: the dataset has episodes 0..{n - 1}")
     if "lerobot" not in meta["formats"]:
         raise MmdsError("mmds view reads the LeRobot part; this dataset was collected with --format mcap only")
-    streams = [StreamSpec(**(s | {"shape": tuple(s["shape"])})) for s in meta["spec"]["streams"]]
-    ds = lerobot_io.open_dataset(root, episodes=[episode])
+    U.read_info(root)  # before lerobot reads through it: templates inside the dataset, bounded shapes
+    fields = ("key", "modality", "shape", "dtype", "unit", "normaliser", "camera", "names")
+    streams = [StreamSpec(**{k: v for k, v in s.items() if k in fields} | {"shape": tuple(s["shape"])})
+               for s in meta["spec"]["streams"]]
     rec = meta["episodes"][episode]
+    events = {}
+    for s in streams:
+        if s.modality == "events" and s.camera in rec.get("event_cameras", []):
+            events[s.camera] = read_events(sidecar_path(root, s.camera, episode), frames=rec["frames"],
+                                           count=rec.get("events", {}).get(s.camera), sensor=tuple(s.shape[-2:]))
     frames, times = [], []
-    events = {c: read_events(sidecar_path(root, c, episode)) for c in rec.get("event_cameras", [])}
-    for i in range(len(ds)):
-        item = ds[i]
+    try:  # lerobot decodes files from anywhere: any failure is the dataset's
+        ds = lerobot_io.open_dataset(root, episodes=[episode])
+        for key in ds.meta.video_keys:  # a linked file may still lead out of the dataset
+            U.inside(root, str(ds.meta.get_video_file_path(episode, key)), root / "meta" / "info.json", "video_path")
+        items = [ds[i] for i in range(len(ds))]
+    except (MmdsError, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # noqa: BLE001 - a damaged dataset, not a bug of mmds
+        raise MmdsRuntimeError(f"{root}: episode {episode} does not load through LeRobotDataset ({type(exc).__name__}: "
+                               f"{str(exc).splitlines()[0][:120] if str(exc) else ''}): run `mmds validate {root}`") \
+            from None
+    if len(items) != rec["frames"]:
+        raise MmdsRuntimeError(f"{root}: episode {episode} has {len(items)} LeRobot frames, meta/mmds.json records "
+                               f"{rec['frames']}: run `mmds validate {root}`")
+    for i, item in enumerate(items):
         obs = {}
         for s in streams:
             key = s.feature_key
+            if key not in item and s.modality != "events":
+                raise MmdsRuntimeError(f"{root}: stream {key} of meta/mmds.json is not in the LeRobot dataset: run "
+                                       f"`mmds validate {root}`")
             if s.modality == "rgb":
                 obs[s.key] = (item[key].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
             elif s.modality == "depth":

@@ -14,6 +14,7 @@ An exported encoder is a folder::
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -130,6 +131,11 @@ def check_config(cfg: object, where: Path) -> None:
     norm = cfg.get("normalisation") or {}
     if not all(isinstance(n, dict) and isinstance(n.get("kind"), str) for n in norm.values()):
         raise bad("normalisation must map features to {kind: ...}")
+    for f, n in norm.items():  # a depth range scales every frame: 0, negative or non-finite is never right
+        for k in ("clip", "depth_max"):
+            v = n.get(k)
+            if v is not None and not (type(v) in (int, float) and math.isfinite(v) and v > 0):
+                raise bad(f"normalisation.{str(f)[:60]}.{k} {str(v)[:40]} is not a positive finite depth in metres")
     if cfg.get("arch") not in REGISTRY:
         raise bad(f"arch {str(cfg.get('arch'))[:40]!r} is not one of {', '.join(REGISTRY)}")
     streams, size, kwargs = cfg.get("streams"), cfg.get("image_size"), cfg.get("kwargs", {})

@@ -3,6 +3,7 @@ sizing an allocation; :meth:`ImportConfig.check` refuses bad options before any 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from mmds.config import check_fields, opt, to_dict
@@ -58,8 +59,10 @@ class ImportConfig:
             raise MmdsError("give --out DIR (a new folder for the dataset), or --inspect to only list the topics")
         if self.time not in TIME_BASES:
             raise MmdsError(f"--time {self.time!r}: choose auto, header or receive")
-        if self.fps is not None and not self.fps > 0:
-            raise MmdsError(f"--fps must be positive, got {self.fps}")
+        for flag, value in (("--fps", self.fps), ("--gap", self.gap_s), ("--depth-max", self.depth_max)):
+            if value is not None and not (math.isfinite(value) and value > 0):  # a positive finite number
+                raise MmdsError(f"{flag} must be positive, got {value:g}" if value <= 0 else
+                                f"{flag} must be a finite number, got {value}")
         if not (self.max_fps > 0 and self.max_frames >= 1):
             raise MmdsError(f"--max-fps and --max-frames must be positive, got {self.max_fps} and {self.max_frames}")
         if self.fps is not None and self.fps > self.max_fps:

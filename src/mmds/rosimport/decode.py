@@ -19,6 +19,12 @@ from PIL import Image
 from mmds.errors import MmdsError, MmdsRuntimeError
 
 IMAGE_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "16uc1", "32fc1", "16sc1")
+DEPTH_PNG_MODES = ("I;16", "I;16B", "I;16L", "I")  # Pillow's modes of a 16-bit grey PNG
+
+
+def encoding(msgtype: str, msg) -> str:
+    """An image message's encoding (Image) or format (CompressedImage), lower case."""
+    return str(msg.format if msgtype.endswith("CompressedImage") else msg.encoding).lower()
 
 
 def stamp_ns(msg, fallback: int) -> int:
@@ -38,6 +44,9 @@ def image(topic: str, msg) -> tuple[str, np.ndarray]:
         raise MmdsError(f"topic {topic}: image encoding {msg.encoding!r} is not supported "
                         f"({', '.join(IMAGE_ENCODINGS)}); use --skip-unknown to leave it out")
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if h < 1 or w < 1:
+        raise MmdsRuntimeError(f"topic {topic}: a {enc} image of width {w} and height {h} (fields width, height): "
+                               "an image needs at least one pixel; the bag is corrupt or the topic carries no image")
     ch, dtype = {"rgb8": (3, "u1"), "bgr8": (3, "u1"), "rgba8": (4, "u1"), "bgra8": (4, "u1"), "mono8": (1, "u1"),
                  "mono16": (1, "u2"), "16uc1": (1, "u2"), "32fc1": (1, "f4"), "16sc1": (1, "i2")}[enc]
     item = np.dtype(dtype).itemsize
@@ -81,7 +90,10 @@ def compressed_image(topic: str, msg) -> tuple[str, np.ndarray]:
     data = bytes(msg.data)
     try:
         if "compresseddepth" in fmt:
-            return "depth", _compressed_depth(fmt, data)
+            try:
+                return "depth", _compressed_depth(fmt, data)
+            except MmdsRuntimeError as exc:
+                raise MmdsRuntimeError(f"topic {topic}: {exc}") from None
         if not any(k in fmt for k in ("jpeg", "jpg", "png")):
             raise MmdsError(f"topic {topic}: compressed format {msg.format!r} is not supported (jpeg, png, "
                             "compressedDepth); use --skip-unknown to leave it out")
@@ -98,7 +110,12 @@ def compressed_image(topic: str, msg) -> tuple[str, np.ndarray]:
 def _compressed_depth(fmt: str, data: bytes) -> np.ndarray:
     """image_transport's compressedDepth: int32 format, float32 depthQuantA, depthQuantB, then PNG."""
     quant_a, quant_b = np.frombuffer(data[4:12], "<f4")
-    raw = np.asarray(Image.open(io.BytesIO(data[12:])), dtype=np.float64)
+    img = Image.open(io.BytesIO(data[12:]))
+    if img.mode not in DEPTH_PNG_MODES:  # image_transport writes one 16-bit grey channel
+        raise MmdsRuntimeError(f"a compressedDepth image holds a {img.mode} {img.format} image (field data), not the "
+                               "16-bit single-channel PNG of image_transport's compressedDepth; map the topic as a "
+                               "colour image, or leave it out")
+    raw = np.asarray(img, dtype=np.float64)
     if "32fc1" in fmt:  # inverse-depth quantisation: d = A / (v - B), 0 invalid
         with np.errstate(divide="ignore", invalid="ignore"):
             out = np.where(raw > 0, quant_a / (raw - quant_b), 0.0)
@@ -142,7 +159,7 @@ def lowdim(msgtype: str, msg) -> tuple[np.ndarray, list[str]]:
         vals = _xyz(p.position) + _xyzw(p.orientation) + _xyz(tw.linear) + _xyz(tw.angular)
         return np.asarray(vals), ["x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz", "wx", "wy", "wz"]
     if short in ("Float32MultiArray", "Float64MultiArray"):
-        vals = np.asarray(msg.data, np.float64)
+        vals = np.asarray(msg.data, np.float64).reshape(-1)
         label = msg.layout.dim[0].label if len(msg.layout.dim) else "value"
         return vals, [f"{label}[{i}]" for i in range(len(vals))]
     if short in ("Float32", "Float64"):

@@ -4,6 +4,7 @@ alignment report (one row per mapped topic). No I/O."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -30,7 +31,14 @@ def depth_max(cfg: ImportConfig, own: dict | None) -> float:
     if own:
         for s in own["spec"].get("streams", []):
             if s["modality"] == "depth" and "max" in s.get("normaliser", {}):
-                return float(s["normaliser"]["max"])
+                value = s["normaliser"]["max"]
+                if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value)
+                                                                                        and value > 0):
+                    raise MmdsRuntimeError(f"{', '.join(cfg.bags)}: the mmds.episode record's depth stream "
+                                           f"{s.get('name')!r} has normaliser max {value!r} (field "
+                                           "spec.streams[].normaliser.max): not a positive finite number of "
+                                           "metres; give --depth-max")
+                return float(value)
     return DEFAULT_DEPTH_MAX
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmds.datasets.untrusted import MAX_SIDE
 from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.sensors.events import EVENT_DTYPE
 
@@ -33,7 +34,7 @@ ENCODINGS = ("evt3", "libcaer")  # event_camera_msgs/EventPacket
 #: packet message type -> the encodings mmds decodes for it
 PACKET_ENCODINGS = {"event_camera_msgs/msg/EventPacket": ENCODINGS,
                     "event_array_msgs/msg/EventArray": ("evt3", "mono")}
-MAX_SENSOR_SIDE = 8192  # px: larger than any event sensor made; a bigger width / height is corrupt
+MAX_SENSOR_SIDE = MAX_SIDE  # px: larger than any event sensor made; a bigger width / height is corrupt
 _T_LIMIT = 2**62  # ns (~146 years): packet time bases beyond it cannot be event times
 SIDECAR_ROWS = 1 << 18  # events per parquet row group written by :func:`write_sidecar`
 

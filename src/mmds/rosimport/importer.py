@@ -39,6 +39,7 @@ from mcap.reader import make_reader
 
 from mmds import fsio
 from mmds.datasets import layout
+from mmds.datasets.bounded_io import check_mcap
 from mmds.datasets.writelock import dataset_writer
 from mmds.errors import MmdsError
 from mmds.rosimport import describe, plan
@@ -88,6 +89,7 @@ def _mmds_metadata(paths: list[Path]) -> dict | None:
     files = [p for q in paths for p in ([q] if q.suffix == ".mcap" else sorted(q.glob("*.mcap")) if q.is_dir() else [])]
     for f in files:
         with contextlib.suppress(Exception), open(f, "rb") as fh:
+            check_mcap(f)  # chunks bounded before mcap may inflate them (no summary: a linear read)
             for m in make_reader(fh).iter_metadata():
                 if m.name == "mmds.episode":
                     return {k: json.loads(v) if k in ("spec", "episode_index", "seed", "fps") else v

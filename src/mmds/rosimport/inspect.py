@@ -15,6 +15,7 @@ import yaml
 from rosbags.highlevel import AnyReader
 
 from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.rosimport.bounded import preflight
 from mmds.rosimport.mapping import KIND, auto_map
 from mmds.rosimport.msgtypes import base_typestore
 
@@ -35,11 +36,13 @@ class TopicInfo:
 
 
 def open_reader(paths: list[str | Path]) -> AnyReader:
-    """The bags ``paths`` opened as one rosbags reader (the caller closes it); one-line errors."""
+    """The bags ``paths`` opened as one rosbags reader (the caller closes it); one-line errors.
+    Each bag first passes :func:`mmds.rosimport.bounded.preflight` (decompression bounded)."""
     ps = [Path(p) for p in paths]
     for p in ps:
         if not p.exists():
             raise MmdsError(f"{p}: no such bag (a ROS 1 .bag, a ROS 2 bag folder, or an .mcap file)")
+    preflight(ps)  # decompression bounded before rosbags inflates anything (mmds.rosimport.bounded)
     try:
         reader = AnyReader(ps, default_typestore=base_typestore())
         reader.open()

@@ -23,6 +23,7 @@ or ``hold`` (previous sample, the default for action and reward: a command holds
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -173,12 +174,18 @@ def load_map(path: str | Path, topics: dict[str, str], skip_unknown: bool = Fals
         raise MmdsError(f"--map {p}: expected `format: {FORMAT}` and a `streams:` mapping of topic -> stream")
     out, seen, skipped = [], {}, []
     for topic, entry in data["streams"].items():
+        if not isinstance(topic, str):
+            raise MmdsError(f"--map {p}: streams key {topic!r} (a {type(topic).__name__}) is not a topic name: "
+                            "write the topic, e.g. `/camera/image_raw: {stream: images.camera}`")
         entry = {"stream": entry} if isinstance(entry, str) or entry is None else entry
         if not isinstance(entry, dict):
             raise MmdsError(f"--map {p}: topic {topic}: expected {{stream: NAME}}")
         stream = entry.get("stream")
         if stream is None:
             continue  # explicitly left out
+        if not isinstance(stream, str):
+            raise MmdsError(f"--map {p}: topic {topic}: stream {stream!r} (a {type(stream).__name__}) is not a stream "
+                            "name: write e.g. `stream: images.front`")
         if topic not in topics:
             raise MmdsError(f"--map {p}: topic {topic} is not in the bag (topics: {', '.join(sorted(topics))})")
         if skip_unknown and topics[topic] not in KIND:
@@ -189,14 +196,20 @@ def load_map(path: str | Path, topics: dict[str, str], skip_unknown: bool = Fals
             raise MmdsError(f"--map {p}: topics {seen[stream]} and {topic} both map to {stream!r} (only state and "
                             "tf take several topics)")
         align = entry.get("align", _default_align(stream))
-        if align not in ("hold", "interpolate"):
+        if not isinstance(align, str) or align not in ("hold", "interpolate"):
             raise MmdsError(f"--map {p}: topic {topic}: align {align!r} is not hold or interpolate")
         seen[stream] = topic
         out.append(TopicMap(topic, stream, topics[topic], align))
     if not out and not skipped:
         raise MmdsError(f"--map {p}: maps no topic to a stream")
     ep = data.get("episodes") or {}
+    if not isinstance(ep, dict):
+        raise MmdsError(f"--map {p}: episodes is a {type(ep).__name__}, expected a mapping such as "
+                        "`episodes: {split: gap, gap_s: 1.0}`")
     split = ep.get("split", "bag")
-    if split not in SPLITS:
+    if not isinstance(split, str) or split not in SPLITS:
         raise MmdsError(f"--map {p}: episodes.split {split!r} is not bag or gap")
-    return ImportMap(out, split, float(ep.get("gap_s", 1.0)), skipped)
+    gap = ep.get("gap_s", 1.0)
+    if isinstance(gap, bool) or not isinstance(gap, int | float) or not (math.isfinite(gap) and gap > 0):
+        raise MmdsError(f"--map {p}: episodes.gap_s {gap!r} is not a positive finite number of seconds")
+    return ImportMap(out, split, float(gap), skipped)

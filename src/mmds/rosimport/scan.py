@@ -41,6 +41,7 @@ class TopicBuilder:
         self.map = tm
         self.stamps = Column(np.int64)  # ns; 0 where the message has no header stamp
         self.recv = Column(np.int64)  # ns
+        self.when = ""  # the message being added: "at T s (header stamp | received)", for errors
 
     def __len__(self) -> int:
         return len(self.recv)
@@ -48,7 +49,9 @@ class TopicBuilder:
     def add(self, msg, t_recv: int) -> None:
         """Keep one deserialised message received at ``t_recv`` ns."""
         self.recv.append(t_recv)
-        self.stamps.append(decode.stamp_ns(msg, 0))
+        stamp = decode.stamp_ns(msg, 0)
+        self.stamps.append(stamp)
+        self.when = f"at {stamp / 1e9:.9f} s (header stamp)" if stamp > 0 else f"at {t_recv / 1e9:.9f} s (received)"
         self._add(msg)
 
     def _add(self, msg) -> None:
@@ -68,15 +71,27 @@ class ImageBuilder(TopicBuilder):
         self.resize = resize  # (height, width) written, or None
         self.kind: str | None = None
         self.shape: tuple[int, ...] | None = None
+        self.encoding: str | None = None  # the first message's encoding (Image) or format (CompressedImage)
 
     def _add(self, msg) -> None:
+        enc = decode.encoding(self.map.msgtype, msg)
+        raw = not self.map.msgtype.endswith("CompressedImage")
         if self.kind is None:
             self.kind, arr = decode.image_message(self.map.topic, self.map.msgtype, msg)
-            self.shape = arr.shape
+            self.shape, self.encoding = arr.shape, enc
+            return
+        i = len(self) - 1
+        if enc != self.encoding:  # same shape, other pixels: 16UC1 mm depth read as 16SC1 labels, ...
+            raise MmdsRuntimeError(f"topic {self.map.topic}: image {i} {self.when} has encoding {enc!r}, the first "
+                                   f"had {self.encoding!r} (field {'encoding' if raw else 'format'}): one topic "
+                                   "must keep one encoding; split the bag or leave the topic out")
 
     def finish(self, stamps: np.ndarray, recv: np.ndarray, base: str) -> TopicData:
         meta = ImageMeta(self.kind, self.shape, self.resize) if self.kind is not None else None
         return TopicData(self.map, *_clocks(stamps, recv, base), image=meta)
+
+
+_VALUE_FIELD = {"JointState": "position, velocity and effort", "Float32MultiArray": "data", "Float64MultiArray": "data"}
 
 
 class LowdimBuilder(TopicBuilder):
@@ -89,6 +104,17 @@ class LowdimBuilder(TopicBuilder):
 
     def _add(self, msg) -> None:
         vals, names = decode.lowdim(self.map.msgtype, msg)
+        topic, i = self.map.topic, len(self) - 1
+        if len(vals) == 0:
+            raise MmdsRuntimeError(f"topic {topic}: message {i} {self.when} has no values (field "
+                                   f"{_VALUE_FIELD.get(self.map.msgtype.rsplit('/', 1)[-1], 'data')} is empty): "
+                                   "leave the topic out of the map")
+        bad = ~np.isfinite(vals)
+        if bad.any():  # refused, not imported: validate rejects non-finite state
+            shown = ", ".join(f"{names[j] if j < len(names) else j}={vals[j]}" for j in np.flatnonzero(bad)[:4])
+            raise MmdsRuntimeError(f"topic {topic}: message {i} {self.when} has {int(bad.sum())} non-finite "
+                                   f"value(s) ({shown}): mmds imports finite values only; leave the topic out of the "
+                                   "map, or clean the bag")
         if self.names is None:
             self.names, self.values = names, Column(np.float64, len(names))
         elif len(vals) != len(self.names):
@@ -104,12 +130,20 @@ class LowdimBuilder(TopicBuilder):
 class CameraInfoBuilder(TopicBuilder):
     """Camera info: the first message's intrinsics."""
 
-    def __init__(self, tm: TopicMap):
+    def __init__(self, tm: TopicMap, resize: tuple[int, int] | None = None):
         super().__init__(tm)
+        self.resize = resize  # (height, width) the images are written at: the intrinsics are scaled to it
         self.info: dict | None = None
 
     def _add(self, msg) -> None:
-        self.info = self.info or decode.camera_info(msg)
+        if self.info is None:
+            info = decode.camera_info(msg)
+            if self.resize and min(info["height"], info["width"]) < 1:  # nothing to scale the intrinsics from
+                raise MmdsRuntimeError(f"topic {self.map.topic}: CameraInfo {self.when} is {info['width']}x"
+                                       f"{info['height']} pixels (fields width, height), so its intrinsics cannot be "
+                                       f"scaled to --size {self.resize[1]}x{self.resize[0]}: leave the topic out of "
+                                       "the map, or import without --size")
+            self.info = info
 
     def finish(self, stamps: np.ndarray, recv: np.ndarray, base: str) -> TopicData:
         return TopicData(self.map, *_clocks(stamps, recv, base), camera_info=self.info)
@@ -186,12 +220,19 @@ class EventBuilder(TopicBuilder):
         return TopicData(self.map, *_clocks(stamps, recv, base), events=rows)
 
 
+def bag_name(conn, paths: list[Path]) -> str:
+    """The bag file (or ROS 2 folder) a connection of an ``AnyReader`` over ``paths`` belongs to."""
+    path = getattr(getattr(conn, "owner", None), "path", None)
+    return str(path) if path is not None else ", ".join(map(str, paths))
+
+
 def _builder(tm: TopicMap, resize: tuple[int, int] | None) -> TopicBuilder:
     fam = tm.family
     if fam == "images":
         return ImageBuilder(tm, resize)
-    return {"events": EventBuilder, "lowdim": LowdimBuilder, "camera_info": CameraInfoBuilder,
-            "tf": TfBuilder}.get(fam, TopicBuilder)(tm)
+    if fam == "camera_info":
+        return CameraInfoBuilder(tm, resize)
+    return {"events": EventBuilder, "lowdim": LowdimBuilder, "tf": TfBuilder}.get(fam, TopicBuilder)(tm)
 
 
 def _clocks(stamps: np.ndarray, recv: np.ndarray, base: str) -> tuple[np.ndarray, np.ndarray]:
@@ -255,7 +296,10 @@ def _read_messages(reader: AnyReader, paths: list[Path], builders: dict[str, Top
                 progress(1)
             if c.topic in skipped:
                 continue
-            why = _add_message(reader, builders[c.topic], c.msgtype, raw, int(t_recv), skip)
+            try:
+                why = _add_message(reader, builders[c.topic], c.msgtype, raw, int(t_recv), skip)
+            except MmdsError as exc:  # the bag the message came from, first
+                raise type(exc)(f"{bag_name(c, paths)}: {exc}") from None
             if why is not None:
                 skipped[c.topic] = why
     except MmdsError:

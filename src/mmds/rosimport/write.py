@@ -20,7 +20,7 @@ from mmds.rosimport import decode
 from mmds.rosimport.events import write_sidecar
 from mmds.rosimport.inspect import bag_error, open_reader
 from mmds.rosimport.plan import Episode
-from mmds.rosimport.scan import Progress
+from mmds.rosimport.scan import Progress, bag_name
 from mmds.rosimport.topics import TopicData
 
 Images = Callable[[int], dict[str, np.ndarray]]  # frame k -> {image stream: array}, called in frame order
@@ -138,9 +138,16 @@ def _decoded_images(reader: AnyReader, paths: list[Path], conns: list[Connection
             if i not in need[c.topic]:
                 continue
             meta = topics[c.topic].image
-            kind, arr = decode.image_message(c.topic, topics[c.topic].map.msgtype, reader.deserialize(raw, c.msgtype))
-            if arr.shape != meta.shape:
-                raise MmdsRuntimeError(f"topic {c.topic}: image {i} is {arr.shape}, the first was {meta.shape}")
+            try:
+                kind, arr = decode.image_message(c.topic, topics[c.topic].map.msgtype,
+                                                 reader.deserialize(raw, c.msgtype))
+                if arr.shape != meta.shape:
+                    raise MmdsRuntimeError(f"topic {c.topic}: image {i} is {arr.shape}, the first was {meta.shape} "
+                                           "(fields width, height)")
+                if kind != meta.kind:  # pass 1 compared the encodings already
+                    raise MmdsRuntimeError(f"topic {c.topic}: image {i} decodes to {kind}, the first to {meta.kind}")
+            except MmdsError as exc:
+                raise type(exc)(f"{bag_name(c, paths)}: {exc}") from None
             yield c.topic, i, decode.resize(kind, arr, meta.resize) if meta.resize else arr
     except MmdsError:
         raise
