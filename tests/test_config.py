@@ -150,8 +150,9 @@ def test_import_config_from_a_file_and_the_command_line_agree():
 def _meta(**over) -> dict:
     ep = {"episode_index": 0, "seed": 0, "frames": 5, "t_ns_first": 0, "t_ns_last": 400, "event_cameras": [],
           "mcap": False, "events": {}, "bytes": 10}
-    meta = layout.dataset_meta({"fps": 12.5, "streams": [], "full_well": float("inf")}, ["lerobot"], {}, ["action"],
-                               None, {"mmds": "x"})
+    meta = layout.dataset_meta({"fps": 12.5, "streams": [], "env": "dmc:cartpole-balance", "profile": "fast",
+                                "condition": {"name": "clean", "full_well": float("inf")}}, ["lerobot"], {},
+                               ["action"], None, {"mmds": "x"})
     return meta | {"episodes": [ep]} | over
 
 
