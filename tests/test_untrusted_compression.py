@@ -216,3 +216,177 @@ def test_the_real_recordings_pass_the_preflight():
     for p in bags:  # talker.mcap has a zstd chunk, evt3_ros1.bag 5 chunks
         preflight([p])
         open_reader([p]).close()
+
+
+# ---- the pre-flight classifies as rosbags does (review findings 1, 2, 3, 13, FIFOs) -----------------
+_SMALL_BZ2 = None
+
+
+def _small_bz2_bomb() -> bytes:
+    """1 MiB of zeros in ~50 bytes of bz2: inflates past any declared size of a few strings."""
+    global _SMALL_BZ2
+    if _SMALL_BZ2 is None:
+        import bz2
+
+        _SMALL_BZ2 = bz2.compress(ZEROS, 9)
+    return _SMALL_BZ2
+
+
+def _ros1_records(data: bytes, at: int = 13) -> list[tuple[bytes, bytes]]:
+    """(op, whole record) of each top-level record of a rosbags-written ROS 1 bag."""
+    out = []
+    while at < len(data):
+        hlen = int.from_bytes(data[at:at + 4], "little")
+        dlen = int.from_bytes(data[at + 4 + hlen:at + 8 + hlen], "little")
+        op = data[at + 4:at + 4 + hlen].split(b"op=", 1)[1][:1]
+        out.append((op, data[at:at + 8 + hlen + dlen]))
+        at += 8 + hlen + dlen
+    return out
+
+
+def _set(record: bytes, name: bytes, value: bytes) -> bytes:
+    i = record.index(name + b"=") + len(name) + 1
+    return record[:i] + value + record[i + len(value):]
+
+
+def _ros1_layout(src: Path, out: Path, magic: bytes = b"#ROSBAG V2.0\n", index_first: bool = False,
+                 info_dlen: int | None = None) -> Path:
+    """The one-chunk bag ``src`` rewritten: another ``magic`` line, the index (connections, chunk info)
+    before the chunk, the chunk info's data length ``info_dlen``; index_pos and chunk_pos follow."""
+    recs = _ros1_records(src.read_bytes())
+    (bh,), (chunk,), (info,) = ([r for op, r in recs if op == k] for k in (b"\x03", b"\x05", b"\x06"))
+    idx = b"".join(r for op, r in recs if op == b"\x04")
+    conns = b"".join(r for op, r in recs if op == b"\x07")
+    if info_dlen is not None:
+        hlen = int.from_bytes(info[:4], "little")
+        info = info[:4 + hlen] + struct.pack("<I", info_dlen) + info[8 + hlen:]
+    at = len(magic) + len(bh)
+    if index_first:
+        index_pos, chunk_pos = at, at + len(conns) + len(info)
+    else:
+        chunk_pos, index_pos = at, at + len(chunk) + len(idx)
+    bh = _set(bh, b"index_pos", struct.pack("<Q", index_pos))
+    info = _set(info, b"chunk_pos", struct.pack("<Q", chunk_pos))
+    body = conns + info + chunk + idx if index_first else chunk + idx + conns + info
+    out.write_bytes(magic + bh + body)
+    return out
+
+
+def _reads(bag: Path, checked: bool = True) -> int:
+    """Messages read from ``bag``: through the pre-flight (``checked``) or by rosbags alone."""
+    from rosbags.highlevel import AnyReader
+
+    reader = open_reader([bag]) if checked else AnyReader([bag], default_typestore=base_typestore())
+    if not checked:
+        reader.open()
+    try:
+        return sum(1 for _ in reader.messages())
+    finally:
+        reader.close()
+
+
+@pytest.mark.parametrize("magic", [b"#ROSBAG V2_0\n", b"#ROSBAG V02.0\n", "#ROSBAG V\u0662.0\n".encode()])
+def test_a_ros1_bag_whose_magic_only_rosbags_regex_accepts_is_still_checked(tmp_path, magic):
+    """rosbags matches ``#ROSBAG V(\\d+).(\\d+)\\n`` (any character for '.', Unicode digits, leading
+    zeros): the pre-flight classifies by the same regex, so the chunk bomb is refused."""
+    honest = _ros1_layout(_ros1(tmp_path / "a.bag", "bz2", None), tmp_path / "honest.bag", magic)
+    assert _reads(honest) == 3  # rosbags reads the variant
+    bag = _ros1_layout(_ros1(tmp_path / "b.bag", "bz2", _small_bz2_bomb()), tmp_path / "bomb.bag", magic)
+    msg = _refused([bag], memory_mb=16)
+    assert str(bag) in msg and "bz2 data inflates past" in msg
+
+
+def test_a_ros1_magic_line_too_long_to_classify_is_refused(tmp_path):
+    bag = tmp_path / "long.bag"
+    bag.write_bytes(b"#ROSBAG V" + b"0" * (70 * 2**10) + b"2.0\n")
+    with pytest.raises(MmdsRuntimeError, match="first line starts like a ROS 1 bag's magic"):
+        preflight([bag])
+
+
+def test_a_ros1_chunk_info_with_a_false_data_length_cannot_hide_its_chunk(tmp_path):
+    """rosbags skips a chunk info's data length and reads ``count`` pairs: a length running past the
+    end stopped the old walk before the chunk. The index is now read as rosbags reads it."""
+    src = _ros1(tmp_path / "a.bag", "bz2", None)
+    assert _reads(_ros1_layout(src, tmp_path / "first.bag", index_first=True)) == 3  # index first: fine
+    lie = _ros1_layout(src, tmp_path / "lie.bag", index_first=True, info_dlen=0xFFFFFFFF)
+    assert _reads(lie, checked=False) == 3  # rosbags ignores the length
+    assert "chunk info at byte" in _refused([lie], memory_mb=16)
+    bomb = _ros1_layout(_ros1(tmp_path / "b.bag", "bz2", _small_bz2_bomb()), tmp_path / "bomb.bag",
+                        index_first=True, info_dlen=0xFFFFFFFF)
+    msg = _refused([bomb], memory_mb=16)
+    assert str(bomb) in msg and "chunk info at byte" in msg
+
+
+def _ros2_mcap_folder(folder: Path, meta_extra: str = "", files: str = "[data_0.mcap]", bomb: bool = True) -> Path:
+    """A ROS 2 folder: metadata.yaml (``meta_extra`` appended) naming ``files``; data_0.mcap holds a
+    zstd chunk declaring 4096 bytes that inflates to 1 MiB (``bomb``) or an honest one."""
+    folder.mkdir()
+    data = zstd.compress(ZEROS) if bomb else zstd.compress(bytes(4096))
+    _mcap(folder / "data_0.mcap", _chunk("zstd", data, 4096))
+    (folder / "metadata.yaml").write_text(
+        "rosbag2_bagfile_information:\n  version: 8\n  storage_identifier: mcap\n"
+        f"  relative_file_paths: {files}\n  duration: {{nanoseconds: 0}}\n"
+        "  starting_time: {nanoseconds_since_epoch: 0}\n  message_count: 0\n  topics_with_message_count: []\n"
+        "  compression_format: ''\n  compression_mode: ''\n" + meta_extra)
+    return folder
+
+
+def test_a_metadata_yaml_only_rosbags_yaml_loader_reads_is_still_checked(tmp_path):
+    """libyaml refuses a lone surrogate escape, ruamel (rosbags) reads it: the old check skipped the
+    folder; it now parses with rosbags' loader and walks the MCAP."""
+    bag = _ros2_mcap_folder(tmp_path / "bag", '  ros_distro: "\\ud800"\n')
+    msg = _refused([bag], memory_mb=16)
+    assert str(bag / "data_0.mcap") in msg and "chunk at byte" in msg
+
+
+@pytest.mark.parametrize("text", ["rosbag2_bagfile_information: [\n", "a: 1\na: 2\n", "\tx: 1\n"])
+def test_a_metadata_yaml_that_does_not_parse_is_refused_not_skipped(tmp_path, text):
+    bag = _ros2_mcap_folder(tmp_path / "bag")
+    (bag / "metadata.yaml").write_text(text)
+    with pytest.raises(MmdsRuntimeError) as e:
+        preflight([bag])
+    msg = str(e.value)
+    assert "\n" not in msg and str(bag / "metadata.yaml") in msg and "does not parse as YAML" in msg
+
+
+@pytest.mark.parametrize("path", ["../data_0.mcap", "/abs/data_0.mcap", "sub/../../data_0.mcap"])
+def test_relative_file_paths_outside_the_folder_are_refused(tmp_path, path):
+    bag = _ros2_mcap_folder(tmp_path / "bag", files=f"['{path}']", bomb=False)
+    with pytest.raises(MmdsRuntimeError, match="outside the bag folder"):
+        preflight([bag])
+
+
+@pytest.mark.parametrize("where", ["storage", "metadata", "bag"])
+def test_a_fifo_rosbags_would_open_is_refused_before_anything_blocks(tmp_path, where):
+    """rosbags opens a FIFO and waits for a writer forever; the pre-flight refuses it (never opened)."""
+    if where == "bag":
+        bag = tmp_path / "x.mcap"
+        os.mkfifo(bag)
+    else:
+        bag = _ros2_mcap_folder(tmp_path / "bag", bomb=False)
+        name = "data_0.mcap" if where == "storage" else "metadata.yaml"
+        (bag / name).unlink()
+        os.mkfifo(bag / name)
+    with pytest.raises(MmdsRuntimeError, match="not a regular file"):
+        preflight([bag])
+
+
+def test_a_rewrite_that_puts_the_mtime_back_is_checked_again(tmp_path):
+    """The pass cache keyed on (path, size, mtime, inode): a same-size bomb written in place with its
+    mtime restored passed unread. The key has the ctime now (os.utime moves it)."""
+    honest = _chunk("zstd", zstd.compress(bytes(4096)), 4096)
+    bomb = _chunk("zstd", zstd.compress(ZEROS), 4096)
+    n = max(len(honest), len(bomb)) + 9  # each padded to one size with a private (skipped) record
+    honest, bomb = (c + _rec(0x80, bytes(n - 9 - len(c))) for c in (honest, bomb))
+    f = _mcap(tmp_path / "x.mcap", honest)
+    preflight([f])
+    st = f.stat()
+    time.sleep(0.02)  # past the kernel's coarse timestamp tick
+    data = _mcap(tmp_path / "y.mcap", bomb).read_bytes()
+    assert len(data) == st.st_size
+    with open(f, "r+b") as fh:  # same inode, same size
+        fh.write(data)
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert (f.stat().st_ino, f.stat().st_size, f.stat().st_mtime_ns) == (st.st_ino, st.st_size, st.st_mtime_ns)
+    with pytest.raises(MmdsRuntimeError, match="chunk at byte"):
+        preflight([f])

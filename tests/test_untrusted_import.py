@@ -6,6 +6,7 @@ the episode."""
 
 import io
 import math
+import struct
 import sys
 import tracemalloc
 from pathlib import Path
@@ -234,3 +235,79 @@ def test_import_memory_does_not_grow_with_the_episode(tmp_path):
     short, long = _import_peak(tmp_path, 64), _import_peak(tmp_path, 256)
     assert long - short < 3 * 2**20, (short, long)
 
+
+
+# ---- image sizes a header declares: refused before Pillow allocates (review finding 9) ------------
+def _png_header(w: int, h: int, depth: int = 8, color: int = 2) -> bytes:
+    """A PNG declaring ``w`` x ``h`` pixels, its pixel data a few bytes (cut short: never decoded)."""
+    import zlib
+
+    def chunk(t: bytes, d: bytes) -> bytes:
+        return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, depth, color, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(bytes(64))) + chunk(b"IEND", b""))
+
+
+def _jpeg_declaring(w: int, h: int) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(buf, "JPEG")
+    data = bytearray(buf.getvalue())
+    i = data.index(b"\xff\xc0") + 5  # SOF0: marker, length (2), precision (1), then height, width
+    data[i:i + 4] = struct.pack(">HH", h, w)
+    return bytes(data)
+
+
+@pytest.mark.parametrize("fmt, data, size", [
+    ("png", _png_header(10000, 10000), "10000x10000"),
+    ("jpeg", _jpeg_declaring(10000, 10000), "10000x10000"),
+    ("16UC1; compressedDepth", bytes(12) + _png_header(8193, 1, 16, 0), "8193x1"),
+    ("png", _png_header(8000, 8000), "8000x8000"),  # within the side cap, past the pixel cap
+], ids=["png", "jpeg", "compressedDepth", "png-pixels"])
+def test_a_compressed_image_declaring_too_many_pixels_is_refused_before_it_decodes(fmt, data, size):
+    from types import SimpleNamespace
+
+    from mmds.rosimport.decode import compressed_image
+
+    tracemalloc.start()
+    try:
+        with pytest.raises(MmdsRuntimeError) as e:
+            compressed_image("/cam/compressed", SimpleNamespace(format=fmt, data=data))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("topic /cam/compressed:") and size in msg and "field data" in msg, msg
+    assert "8192 px" in msg and f"{2**25:,} pixels" in msg and peak < 2**20  # (decode.MAX_PIXELS)
+
+
+def test_a_compressed_depth_bomb_is_refused_in_one_line_naming_the_bag_and_topic(tmp_path, capsys, monkeypatch):
+    topic = "/cam/depth/compressed"
+    data = np.frombuffer(bytes(12) + _png_header(10000, 10000, 16, 0), np.uint8)
+    msgs = [(topic, "sensor_msgs/msg/CompressedImage", T0 + k * DT, T["sensor_msgs/msg/CompressedImage"](
+        header=_header(T0 + k * DT), format="16UC1; compressedDepth", data=data)) for k in range(2)]
+    bag = _write(tmp_path / "bag", msgs)
+    _refused(capsys, monkeypatch, tmp_path, bag, says=(str(bag), topic, "10000x10000", "field data", "MAX_SIDE"))
+
+
+def test_a_raw_image_past_the_side_cap_is_refused_naming_the_fields(tmp_path, capsys, monkeypatch):
+    bag = _write(tmp_path / "bag", _images(2, h=8193, w=1))
+    _refused(capsys, monkeypatch, tmp_path, bag, says=(str(bag), IMG, "height 8193", "fields width, height", "8192"))
+
+
+# ---- inspect: a damaged bag is one line (review finding 12) ----------------------------------------
+def test_inspect_of_a_bag_damaged_past_its_index_is_one_line(tmp_path, capsys, monkeypatch):
+    """An honest index, a message record without its op: rosbags raises while reading messages."""
+    from rosbags.rosbag1 import Writer
+
+    bag = tmp_path / "bad.bag"
+    with Writer(bag) as w:
+        c = w.add_connection("/chatter", "std_msgs/msg/String", typestore=TS)
+        w.write(c, 10**9, TS.serialize_ros1(T["std_msgs/msg/String"](data="hi"), "std_msgs/msg/String"))
+    b = bytearray(bag.read_bytes())
+    i = b.index(b"op=\x02")
+    b[i:i + 4] = b"xx=\x02"
+    bag.write_bytes(bytes(b))
+    status, err = _cli(capsys, monkeypatch, "import", bag, "--inspect")
+    lines = [x for x in err.splitlines() if x.startswith("error:")]
+    assert status == 1 and len(lines) == 1 and "unexpected" not in err and "Traceback" not in err, err
+    assert str(bag) in lines[0] and "truncated or corrupt" in lines[0]

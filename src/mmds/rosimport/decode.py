@@ -12,12 +12,17 @@ Every problem raises one line naming the topic.
 from __future__ import annotations
 
 import io
+import warnings
 
 import numpy as np
 from PIL import Image
 
+from mmds.datasets.untrusted import MAX_SIDE
 from mmds.errors import MmdsError, MmdsRuntimeError
 
+MAX_PIXELS = 2**25
+"""Pixels a compressed image may declare (~33.5 M: 8K UHD, 7680 x 4320, fits), besides :data:`MAX_SIDE`
+a side: checked on the PNG / JPEG header, before Pillow allocates and decodes the image."""
 IMAGE_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "mono16", "16uc1", "32fc1", "16sc1")
 DEPTH_PNG_MODES = ("I;16", "I;16B", "I;16L", "I")  # Pillow's modes of a 16-bit grey PNG
 
@@ -47,6 +52,10 @@ def image(topic: str, msg) -> tuple[str, np.ndarray]:
     if h < 1 or w < 1:
         raise MmdsRuntimeError(f"topic {topic}: a {enc} image of width {w} and height {h} (fields width, height): "
                                "an image needs at least one pixel; the bag is corrupt or the topic carries no image")
+    if h > MAX_SIDE or w > MAX_SIDE:
+        raise MmdsRuntimeError(f"topic {topic}: a {enc} image of width {w} and height {h} (fields width, height): "
+                               f"above the {MAX_SIDE} px a side mmds imports (MAX_SIDE); the bag is corrupt, or "
+                               "leave the topic out")
     ch, dtype = {"rgb8": (3, "u1"), "bgr8": (3, "u1"), "rgba8": (4, "u1"), "bgra8": (4, "u1"), "mono8": (1, "u1"),
                  "mono16": (1, "u2"), "16uc1": (1, "u2"), "32fc1": (1, "f4"), "16sc1": (1, "i2")}[enc]
     item = np.dtype(dtype).itemsize
@@ -97,7 +106,11 @@ def compressed_image(topic: str, msg) -> tuple[str, np.ndarray]:
         if not any(k in fmt for k in ("jpeg", "jpg", "png")):
             raise MmdsError(f"topic {topic}: compressed format {msg.format!r} is not supported (jpeg, png, "
                             "compressedDepth); use --skip-unknown to leave it out")
-        img = Image.open(io.BytesIO(data))
+        img = _open(data)
+        try:
+            _check_size(img)
+        except MmdsRuntimeError as exc:
+            raise MmdsRuntimeError(f"topic {topic}: {exc}") from None
         img.load()
         return "rgb", np.asarray(img.convert("RGB"))
     except MmdsError:
@@ -107,10 +120,28 @@ def compressed_image(topic: str, msg) -> tuple[str, np.ndarray]:
                         f"{type(exc).__name__})") from None
 
 
+def _open(data: bytes) -> Image.Image:
+    """``Image.open`` (the header only), without Pillow's bomb warning: :func:`_check_size` decides."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        return Image.open(io.BytesIO(data))
+
+
+def _check_size(img: Image.Image) -> None:
+    """Refuse an image whose header declares more than :data:`MAX_SIDE` a side or :data:`MAX_PIXELS`
+    (before ``load()``: a few hundred KB of PNG / JPEG can declare gigabytes of pixels)."""
+    w, h = img.size
+    if w > MAX_SIDE or h > MAX_SIDE or w * h > MAX_PIXELS:
+        raise MmdsRuntimeError(f"a {img.format} image whose header declares {w}x{h} pixels (field data), above the "
+                               f"{MAX_SIDE} px a side / {MAX_PIXELS:,} pixels mmds decodes (MAX_SIDE, MAX_PIXELS); "
+                               "the bag is corrupt or hostile, or leave the topic out")
+
+
 def _compressed_depth(fmt: str, data: bytes) -> np.ndarray:
     """image_transport's compressedDepth: int32 format, float32 depthQuantA, depthQuantB, then PNG."""
     quant_a, quant_b = np.frombuffer(data[4:12], "<f4")
-    img = Image.open(io.BytesIO(data[12:]))
+    img = _open(data[12:])
+    _check_size(img)
     if img.mode not in DEPTH_PNG_MODES:  # image_transport writes one 16-bit grey channel
         raise MmdsRuntimeError(f"a compressedDepth image holds a {img.mode} {img.format} image (field data), not the "
                                "16-bit single-channel PNG of image_transport's compressedDepth; map the topic as a "

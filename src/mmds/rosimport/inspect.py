@@ -68,11 +68,16 @@ def inspect_bags(paths: list[str | Path]) -> list[TopicInfo]:
             info = topics.get(c.topic)
             if info is None:
                 topics[c.topic] = TopicInfo(c.topic, c.msgtype, 0, 0, 0, KIND.get(c.msgtype))
-        for c, t, _ in reader.messages():
-            info = topics[c.topic]
-            info.count += 1
-            info.first_ns = t if info.first_ns == 0 else min(info.first_ns, t)
-            info.last_ns = max(info.last_ns, t)
+        try:
+            for c, t, _ in reader.messages():
+                info = topics[c.topic]
+                info.count += 1
+                info.first_ns = t if info.first_ns == 0 else min(info.first_ns, t)
+                info.last_ns = max(info.last_ns, t)
+        except MmdsError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - rosbags' reader errors on a damaged file
+            raise bag_error([Path(p) for p in paths], exc) from None
         return sorted(topics.values(), key=lambda i: i.topic)
     finally:
         reader.close()
