@@ -181,13 +181,70 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
         raise MmdsRuntimeError(f"{cfg_path}: not valid JSON ({str(exc)[:80]})") from None
     check_config(cfg, cfg_path)
     try:
-        enc = build(cfg["arch"], cfg["streams"], tuple(cfg["image_size"]), **cfg.get("kwargs", {}))
+        weights = load_file(str(path / "model.safetensors"))
+    except (RuntimeError, OSError) as exc:
+        raise MmdsRuntimeError(f"{path}: weights do not match encoder.json ({str(exc).splitlines()[0]})") from None
+    try:
+        enc = _build_for(weights, cfg["arch"], cfg["streams"], tuple(cfg["image_size"]), **cfg.get("kwargs", {}))
     except (TypeError, ValueError, KeyError, ZeroDivisionError, RuntimeError, MmdsError) as exc:
         raise MmdsRuntimeError(f"{cfg_path}: does not describe an encoder mmds builds ({type(exc).__name__}: "
                                f"{str(exc)[:100]})") from None
     try:
-        enc.load_state_dict(load_file(str(path / "model.safetensors")))
-    except (RuntimeError, OSError) as exc:
+        enc.load_state_dict(weights)
+    except RuntimeError as exc:
         raise MmdsRuntimeError(f"{path}: weights do not match encoder.json ({str(exc).splitlines()[0]})") from None
     enc.mmds_config = {k: v for k, v in cfg.items()}
     return enc.to(device).eval()
+
+
+#: the initialisers encoders and torch's layers call while they are built (torch.nn.init)
+_INITS = ("orthogonal_", "kaiming_uniform_", "kaiming_normal_", "xavier_uniform_", "xavier_normal_", "uniform_",
+          "normal_", "trunc_normal_", "zeros_", "ones_", "constant_")
+
+
+def _build_for(weights: dict, arch: str, streams: dict, image_size: tuple, **kwargs) -> nn.Module:
+    """:func:`build` without its random initialisation, for ``weights`` that overwrite every parameter
+    and persistent buffer (``load_state_dict`` is strict): ``torch.nn.init``'s initialisers do nothing
+    while it builds (the pattern of transformers' ``no_init_weights``). Buffers computed from the
+    config (input normalisation) are built as usual."""
+    from torch.nn import init
+
+    saved = {name: getattr(init, name) for name in _INITS}
+    try:
+        for name in _INITS:
+            setattr(init, name, _keep)
+        enc = build(arch, streams, image_size, **kwargs)
+    finally:
+        for name, fn in saved.items():
+            setattr(init, name, fn)
+    missing = ({n for n, _ in enc.named_parameters()} | set(enc.state_dict())) - set(weights)
+    if missing:  # load_state_dict will refuse these weights: say so from a properly built encoder
+        return build(arch, streams, image_size, **kwargs)
+    return enc
+
+
+def _keep(tensor: torch.Tensor, *args, **kwargs) -> torch.Tensor:
+    return tensor
+
+
+def fold(encoder: nn.Module) -> nn.Module:
+    """A copy of ``encoder`` (built by :func:`build` or :func:`load`) for inference: every
+    parametrisation (spectral norm) computed once into a plain weight, in eval mode, without gradients.
+    The same features as ``encoder.eval()`` (its parametrised weight is what the folded one holds),
+    without the per-forward normalisation. The copy is built afresh, not deep-copied: a deep copy
+    shares torch's per-module parametrisation classes, and removing one from the copy would break
+    the original."""
+    from torch.nn.utils import parametrize
+
+    cfg = encoder.mmds_config
+    weights = {k: v.detach() for k, v in encoder.state_dict().items()}
+    out = _build_for(weights, cfg["arch"], cfg["streams"], tuple(cfg["image_size"]), **cfg.get("kwargs", {}))
+    out.load_state_dict(weights)
+    out.mmds_config = dict(cfg)
+    out = out.to(next(encoder.parameters()).device).eval()
+    with torch.no_grad():
+        for m in list(out.modules()):  # listed first: removing a parametrisation changes the module tree
+            if parametrize.is_parametrized(m):
+                for name in list(m.parametrizations):
+                    parametrize.remove_parametrizations(m, name, leave_parametrized=True)
+    return out.requires_grad_(False)

@@ -71,6 +71,9 @@ class EvalConfig:
                                  "50 episodes).", kind=FRAMES)
     eval_episodes: int | None = opt(None, "Deterministic episodes per evaluation and condition (default: the task "
                                     "family's, 10; nav 50).")
+    eval_batch: int = opt(16, "Evaluation episodes stepped together, one batched encoder and policy forward per "
+                          "step; 1: one at a time (the numbers of mmds before 2026-12-18, bit for bit; batches "
+                          "round differently, within 0.2% of a return).", bounds=(1, 64))
     checkpoint_every: int = opt(10_000, "Frames between checkpoints.", kind=FRAMES, bounds=(1, None))
     action_repeat: int | None = opt(None, "Physics steps per action (default: the task's usual, cartpole 8).",
                                     bounds=(1, 1000))

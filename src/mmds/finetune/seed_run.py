@@ -15,6 +15,7 @@ from mmds.checkpoint import load_checkpoint, save_checkpoint
 from mmds.device import resolve_device
 from mmds.envs.families import Metric, registered_families
 from mmds.finetune.config import EVAL_SEED_OFFSET, EvalConfig, agent_config
+from mmds.finetune.lockstep import BatchPipes, inference_encoder, lockstep_episodes
 from mmds.finetune.observe import (
     BLIND_DIM,
     GOAL,
@@ -37,8 +38,8 @@ class Features:
         enc = source.encoder
         if enc is not None:
             enc.to(device)
-            if not finetune:
-                enc.eval().requires_grad_(False)
+            if not finetune:  # frozen: its inference copy (spectral norm folded); exports keep the source's
+                enc = inference_encoder(enc.eval().requires_grad_(False))
         self.encoder = enc
 
     @property
@@ -143,6 +144,7 @@ class SeedRun:
                          encoder_options=cfg.encoder_options, event_t0=cfg.event_t0)
         self.finetune = cfg.encoder in ("scratch", "got") or (cfg.mode == "finetune" and source.kind == "path")
         self.eval_envs = {c: make_eval_env(cfg, source, c, seed + EVAL_SEED_OFFSET) for c in cfg.eval_conditions}
+        self._extra_envs: dict[str, list] = {}  # the lockstep evaluation's other environments per condition
         probe = next(iter(self.eval_envs.values()))
         self.action_space = probe.action_space
         self.discrete = int(getattr(self.action_space, "n", 0) or 0)  # nav actions=discrete: PPO, categorical
@@ -220,38 +222,38 @@ class SeedRun:
     # ---- evaluation -----------------------------------------------------------------------
     def evaluate(self, label: int) -> None:
         """Deterministic episodes on every evaluation condition, logged at frame ``label`` (the
-        scheduled frame: seeds whose episodes end at different frames stay comparable)."""
-        for cond, env in self.eval_envs.items():
-            feat = Features(self.source, self.finetune, self.device)  # its own frame stack
-            feat.encoder = self.feat.encoder
+        scheduled frame: seeds whose episodes end at different frames stay comparable). Up to
+        ``eval_batch`` episodes run together (:mod:`mmds.finetune.lockstep`), each in its own
+        environment with the seed episode ``j`` always had."""
+        n = min(self.cfg.eval_episodes, self.cfg.eval_batch)
+        recurrent = getattr(self.agent, "recurrent", False)  # PPO with a GRU: its state carried per episode
+        enc = self.feat.encoder
+        if enc is not None:
+            enc.eval()  # greedy rollouts: no training-time input noise (GoT)
+        for cond in self.eval_envs:
+            envs = self._eval_envs(cond, n)
             returns, finals = [], []
-            if feat.encoder is not None:
-                feat.encoder.eval()  # greedy rollouts: no training-time input noise (GoT)
-            recurrent = getattr(self.agent, "recurrent", False)  # PPO with a GRU: its state carried per episode
-            for j in range(self.cfg.eval_episodes):
-                obs, _ = env.reset(seed=self.seed * 1000 + EVAL_SEED_OFFSET + j)
-                row, ret, done, info = feat.observe(obs, True), 0.0, False, {}
-                state = self.agent.initial_state(1) if recurrent else None
-                while not done:
-                    if recurrent:
-                        a, _, _, state = self.agent.act(feat.agent_input(row), deterministic=True, state=state)
-                    else:
-                        a = self.agent.act(feat.agent_input(row), deterministic=True)[0]
-                    a = a.cpu().numpy()
-                    obs, r, term, trunc, info = env.step(self.env_action(a))
-                    ret += r
-                    done = term or trunc
-                    if not done:
-                        row = feat.observe(obs, False)
-                returns.append(ret)
-                finals.append(info)
-            if feat.encoder is not None and self.finetune:
-                feat.encoder.train()
+            every = [self.seed * 1000 + EVAL_SEED_OFFSET + j for j in range(self.cfg.eval_episodes)]
+            for j0 in range(0, len(every), n):
+                seeds = every[j0:j0 + n]
+                pipes = BatchPipes(self.source, len(seeds), enc, self.finetune, self.device)
+                r, f = lockstep_episodes(envs[:len(seeds)], seeds, pipes, self.agent, self.env_action, recurrent)
+                returns += r
+                finals += f
             self.log("metrics.jsonl", {"frame": label, "frame_actual": self.frame, "condition": cond,
                                        "return_mean": float(np.mean(returns)),
                                        "return_std": float(np.std(returns)), "episodes": len(returns),
                                        **episode_metrics(finals, self.cfg.family.metrics),
                                        "time": round(time.perf_counter() - self.t0, 2)})
+        if enc is not None and self.finetune:
+            enc.train()
+
+    def _eval_envs(self, cond: str, n: int) -> list:
+        """``n`` environments of condition ``cond``: the first made at start-up, the others on first use."""
+        extra = self._extra_envs.setdefault(cond, [])
+        while len(extra) < n - 1:
+            extra.append(make_eval_env(self.cfg, self.source, cond, self.seed + EVAL_SEED_OFFSET))
+        return [self.eval_envs[cond], *extra]
 
     def maybe_evaluate(self) -> None:
         while self.frame >= self.next_eval and self.next_eval < self.cfg.frames:
