@@ -292,3 +292,153 @@ def test_a_mistyped_mmds_episode_record_is_reported(ds, tmp_path, capsys, old, n
     assert data.count(old) == 1
     p.write_bytes(data.replace(old, new))
     _refused(capsys, root, match, ("validate",))
+
+
+# ---- folders mmds deletes and links in: never through a link (findings 4, 5) -------------------------
+def _linked_out(ds: Path, tmp_path: Path, folder: str) -> tuple[Path, Path]:
+    """A copy whose ``folder`` (``mcap`` or ``events/fixed``) links to a victim's folder of lookalike files."""
+    root = _copy(ds, tmp_path)
+    victim = tmp_path / "victim" / folder.replace("/", "_")
+    shutil.copytree(root / folder, victim)
+    shutil.rmtree(root / folder)
+    ext = ".mcap" if folder == "mcap" else ".parquet"
+    (victim / f"episode-000007{ext}").write_bytes(b"victim's 7")
+    (victim / f"episode-000002{ext}").write_bytes(b"victim's 2")
+    (victim / "notes.tmp").write_text("victim's notes")
+    (root / folder).symlink_to(victim)
+    return root, victim
+
+
+@pytest.mark.parametrize("folder", ["mcap", "events/fixed"])
+def test_repair_never_deletes_through_a_linked_mcap_or_events_folder(ds, tmp_path, capsys, folder):
+    root, victim = _linked_out(ds, tmp_path, folder)
+    before = {p.name: p.read_bytes() for p in victim.iterdir()}
+    code, err, out = _cli(capsys, "validate", root, "--repair")
+    assert code == 2 and err.startswith("error: ") and "is a symbolic link" in err and len(err.splitlines()) == 1, err
+    assert {p.name: p.read_bytes() for p in victim.iterdir()} == before
+    code, err, out = _cli(capsys, "validate", root)  # validate reports it (it never lists through the link)
+    assert code == 1 and "is a symbolic link" in out, out
+
+
+def _plant_staged(root: Path, record: dict) -> Path:
+    st = root / ".mmds" / "staging" / "episode-000002"
+    (st / "events").mkdir(parents=True)
+    (st / "episode.json").write_text(json.dumps(record))
+    (st / "episode-000002.mcap").write_bytes(b"ATTACKER CONTENT")
+    (st / "events" / "fixed.parquet").write_bytes(b"ATTACKER CONTENT")
+    return st
+
+
+@pytest.mark.parametrize("folder", ["mcap", "events/fixed"])
+def test_a_planted_staged_episode_never_writes_through_a_linked_folder(ds, tmp_path, capsys, folder):
+    root, victim = _linked_out(ds, tmp_path, folder)
+    _plant_staged(root, {"episode_index": 2, "frames": 1, "t_ns_first": 0, "t_ns_last": 0, "mcap": True,
+                         "event_cameras": ["fixed"], "events": {"fixed": 1}})
+    before = {p.name: p.read_bytes() for p in victim.iterdir()}
+    code, err, out = _cli(capsys, "validate", root, "--repair")
+    assert code == 2 and "is a symbolic link" in err and "Traceback" not in err, err
+    assert {p.name: p.read_bytes() for p in victim.iterdir()} == before
+
+
+@pytest.mark.parametrize("record,match", [
+    ({"episode_index": 5, "frames": 1, "t_ns_first": 0, "t_ns_last": 0}, "episode_index 5 is not 2"),
+    ({"episode_index": 2, "frames": "1", "t_ns_first": 0, "t_ns_last": 0}, "frames"),
+    ([1, 2], "episode.json"),
+])
+def test_a_planted_staged_episode_json_is_checked_before_it_is_linked(ds, tmp_path, capsys, record, match):
+    from mmds.datasets import layout
+
+    root = _copy(ds, tmp_path)
+    _plant_staged(root, record)
+    with pytest.raises(MmdsError, match=match):
+        layout.commit(root, {k: v for k, v in layout.read_mmds_json(root).items() if k != "episodes"}, False)
+    assert not (root / "mcap" / "episode-000002.mcap").exists()
+    assert len(layout.committed_episodes(root)) == 2
+
+
+# ---- JSON the dataset supplies: a regular file inside it, capped (finding 7) ----------------------------
+@pytest.mark.parametrize("name,how", [("info.json", "zero"), ("mmds.json", "zero"), ("info.json", "fifo"),
+                                      ("info.json", "big"), ("mmds.json", "outside")])
+def test_dataset_json_through_a_device_a_fifo_or_over_its_cap_is_one_line(ds, tmp_path, capsys, monkeypatch,
+                                                                          name, how):
+    import os
+
+    root = _copy(ds, tmp_path)
+    p = root / "meta" / name
+    if how == "zero":
+        p.unlink()
+        p.symlink_to("/dev/zero")
+    elif how == "fifo":
+        p.unlink()
+        os.mkfifo(p)
+    elif how == "outside":
+        (tmp_path / "elsewhere.json").write_bytes(p.read_bytes())
+        p.unlink()
+        p.symlink_to(tmp_path / "elsewhere.json")
+    else:
+        monkeypatch.setattr(U, "MAX_INFO_JSON", 1000)
+        p.write_bytes(p.read_bytes() + b" " * 1000)
+    match = {"zero": "resolves outside the dataset", "fifo": "not a regular file", "big": "larger than",
+             "outside": "resolves outside the dataset"}[how]
+    _refused(capsys, root, match, ("validate", "cache") if name == "info.json" else ("info", "validate", "cache"))
+
+
+# ---- sidecar footers: allocations from what is read (finding 8) -------------------------------------
+def _lie_rows(path: Path, real: int, fake: int, everywhere: bool) -> None:
+    """Rewrite ``num_rows`` in the parquet footer (the file's; ``everywhere``: its row groups' too)."""
+    import struct
+
+    def varint(n: int) -> bytes:
+        out = b""
+        while True:
+            b, n = n & 0x7F, n >> 7
+            if not n:
+                return out + bytes([b])
+            out += bytes([b | 0x80])
+
+    data = path.read_bytes()
+    n = struct.unpack("<I", data[-8:-4])[0]
+    foot = data[-8 - n:-8]
+    old, new = varint(real << 1), varint(fake << 1)  # zigzag of a positive i64
+    foot = foot.replace(old, new) if everywhere else foot.replace(b"\x16" + old, b"\x16" + new, 1)
+    path.write_bytes(data[:-8 - n] + foot + struct.pack("<I", len(foot)) + b"PAR1")
+
+
+@pytest.mark.parametrize("fake,everywhere,match", [
+    (400_000_000, False, "its row groups"), (400_000_000, True, "holds 13 events, its footer declares 400000000"),
+    (1 << 32, True, "holds 13 events"), ((1 << 32) + 1, True, "more than"),
+])
+def test_a_sidecar_footer_declaring_more_rows_than_it_holds_allocates_nothing(tmp_path, fake, everywhere, match):
+    import pyarrow as pa
+
+    from mmds.datasets.sidecar import SCHEMA, read_events
+
+    p = tmp_path / "ev.parquet"
+    pq.write_table(pa.table({"frame_index": np.zeros(13, np.int32), "x": np.zeros(13, np.uint16),
+                             "y": np.zeros(13, np.uint16), "t_ns": np.arange(13, dtype=np.int64),
+                             "p": np.ones(13, np.int8)}, schema=SCHEMA), p)
+    _lie_rows(p, 13, fake, everywhere)
+    tracemalloc.start()
+    try:
+        with pytest.raises(MmdsError, match=match):
+            read_events(p, frames=10)
+        assert tracemalloc.get_traced_memory()[1] < 64 << 20
+    finally:
+        tracemalloc.stop()
+
+
+# ---- path templates: no format spec or conversion on video_key (finding 11) ---------------------------
+@pytest.mark.parametrize("field", ["{video_key:d}", "{video_key!x}", "{video_key!r}", "{video_key:>9}",
+                                   "{video_key:{chunk_index}}"])
+def test_a_format_spec_or_conversion_on_video_key_is_one_line(ds, tmp_path, capsys, field):
+    root = _copy(ds, tmp_path)
+    tpl = f"videos/{field}/chunk-{{chunk_index:03d}}/file-{{file_index:03d}}.mp4"
+    _edit_json(root, "info.json", lambda i: i.update(video_path=tpl))
+    _refused(capsys, root, "video_path", ("validate", "cache"))
+
+
+def test_template_refuses_what_format_would_raise_on():
+    for bad in ("videos/{chunk_index:03x}.mp4", "videos/{chunk_index!s}.mp4", "{file_index:,d}", "{chunk_index[0]}"):
+        with pytest.raises(MmdsError, match="path template|has the field"):
+            U.template(bad, "info.json", "data_path")
+    assert U.template("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet", "x", "data_path")

@@ -144,3 +144,70 @@ def test_workers_are_capped_by_the_cpus_and_memory_available(tmp_path):
               "--modalities", "state", "--workers", "512", "--out", tmp_path / "d")
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"note: --workers 512 lowered to {min(cpus, 512)}" in r.stderr, r.stderr
+
+
+# ---- view: outputs replace links, never write through them (finding 6) -----------------------------
+def test_view_replaces_linked_outputs_and_refuses_a_linked_views_folder(dataset, tmp_path):
+    import shutil
+
+    from mmds.datasets.view import view
+
+    root = tmp_path / "copy"
+    shutil.copytree(dataset, root, symlinks=True)
+    victims = [tmp_path / "victim.txt", tmp_path / "victim2.txt"]
+    for v in victims:
+        v.write_text("mine")
+    (root / "views").mkdir(exist_ok=True)
+    for v, ext in zip(victims, ("mp4", "png"), strict=True):
+        (root / "views" / f"episode-000000.{ext}").unlink(missing_ok=True)
+        (root / "views" / f"episode-000000.{ext}").symlink_to(v)
+    out = view(root, 0)
+    assert all(v.read_text() == "mine" for v in victims)
+    for key in ("video", "contact_sheet"):
+        p = Path(out[key])
+        assert not p.is_symlink() and p.stat().st_size > 100, key
+    assert sorted(p.name for p in (root / "views").iterdir()) == ["episode-000000.mp4", "episode-000000.png"]
+    shutil.rmtree(root / "views")
+    (tmp_path / "elsewhere").mkdir()
+    (root / "views").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(MmdsError, match="is a symbolic link"):
+        view(root, 0)
+    assert not list((tmp_path / "elsewhere").iterdir())
+
+
+# ---- a cache that came with the dataset is never used (finding 10) -----------------------------------
+def test_a_cache_shipped_inside_the_dataset_is_rebuilt_not_trusted(dataset, tmp_path):
+    import shutil
+
+    import numpy as np
+
+    from mmds.datasets.cache import fingerprint, load_cache
+
+    publisher = tmp_path / "publisher"
+    shutil.copytree(dataset, publisher, symlinks=True)
+    c = load_cache(publisher)
+    key = "observation.state"
+    real = np.array(c.arrays[key][0])
+    arr = np.load(c.path / f"{key}.npy")
+    arr[:] = 1234.5
+    np.save(c.path / f"{key}.npy", arr)  # poisoned: names, sizes, mtimes of the dataset's files unchanged
+    victim = tmp_path / "victim"
+    shutil.copytree(publisher, victim, symlinks=True)  # copy2 keeps mtimes, as tar does
+    assert fingerprint(victim) == fingerprint(publisher) == c.path.name
+    got = load_cache(victim)
+    assert got.path.name == c.path.name and np.array_equal(got.arrays[key][0], real)
+    assert load_cache(victim, build=False).path == got.path  # built here: used as it is
+
+
+def test_a_cache_larger_than_the_free_disk_is_refused_before_writing(dataset, tmp_path, monkeypatch):
+    import shutil
+    import types
+
+    from mmds.datasets import cache
+
+    root = tmp_path / "copy"
+    shutil.copytree(dataset, root, symlinks=True, ignore=shutil.ignore_patterns(".mmds"))
+    monkeypatch.setattr(cache.shutil, "disk_usage", lambda p: types.SimpleNamespace(total=1 << 30, used=0, free=100))
+    with pytest.raises(MmdsError, match=r"needs \d+\.\d MiB, .* has 0\.0 MiB free"):
+        cache.build_cache(root)
+    assert [p.name for p in cache.cache_dir(root).iterdir()] == []

@@ -13,7 +13,10 @@ writes ``DIR/.mmds/cache/<fingerprint>/``:
 
 The fingerprint hashes ``meta/info.json``, ``meta/mmds.json`` (if any) and the names, sizes and
 modification times of every data and video file, so a changed dataset gets a new cache (the old one
-is removed). The cache is written into a temporary folder and renamed: an interrupted build leaves
+is removed); ``cache.json`` also records a local stamp (device, inode and ctime of those files), so a
+cache that came inside the dataset (a tarball keeps mtimes) is never used: it is rebuilt here. The bytes
+a build will write are checked against the free disk first.
+The cache is written into a temporary folder and renamed: an interrupted build leaves
 nothing that reads as a cache. Works for any LeRobot v3 dataset with video or array features.
 """
 
@@ -31,6 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from mmds.datasets import untrusted as U
+from mmds.datasets.cache_video import VIDEO_SLACK, decode_video_feature  # noqa: F401 - VIDEO_SLACK: validate's
+from mmds.datasets.cache_video import safe_name as _safe
 from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.datasets.writelock import shared_build
 from mmds.errors import MmdsError
@@ -44,12 +49,23 @@ def fingerprint(root: Path) -> str:
     """Hash of the dataset's metadata and the identity (name, size, mtime) of every file it holds
     outside ``.mmds`` and ``views`` (parquet, videos wherever ``info.json`` places them, sidecars);
     links are not followed into folders, and a linked file counts as its target."""
+    return _identity(root)[0]
+
+
+def _identity(root: Path) -> tuple[str, str]:
+    """(:func:`fingerprint`, the local stamp): the stamp hashes where those files are on this machine (the
+    dataset folder's device and inode, every file's device, inode and ctime). A copy, a tar extraction or a
+    download makes new inodes and ctimes (no program can set a ctime), so a cache that came with the dataset
+    (``.mmds/cache/<fingerprint>/`` with arrays of anything) never matches it and is rebuilt from the files
+    that ``mmds validate`` checks; the fingerprint stays the content's, as ``pretrain --resume`` compares it."""
     root = Path(root)
-    h = hashlib.sha256()
-    for name in ("meta/info.json", "meta/mmds.json"):
+    h, local = hashlib.sha256(), hashlib.sha256()
+    st = root.stat()
+    local.update(f"{st.st_dev}:{st.st_ino}".encode())
+    for name, cap in (("meta/info.json", U.MAX_INFO_JSON), ("meta/mmds.json", U.MAX_MMDS_JSON)):
         p = root / name
-        if p.is_file():
-            h.update(name.encode() + p.read_bytes())
+        if os.path.lexists(p):
+            h.update(name.encode() + U.read_capped(p, cap, root))
     files = []
     for top, dirs, names in os.walk(root):
         if Path(top) == root:
@@ -60,7 +76,20 @@ def fingerprint(root: Path) -> str:
         with contextlib.suppress(OSError):  # a dangling link: nothing to decode
             st = p.stat()
             h.update(f"{p.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}".encode())
-    return h.hexdigest()[:16]
+            local.update(f"{p.relative_to(root)}:{st.st_dev}:{st.st_ino}:{st.st_ctime_ns}".encode())
+    return h.hexdigest()[:16], local.hexdigest()[:32]
+
+
+def _built_here(path: Path, local: str) -> bool:
+    """``path`` is a cache that :func:`build_cache` wrote for these very files (its ``cache.json`` holds this
+    machine's local stamp of them)."""
+    if path.is_symlink() or not (path / "cache.json").is_file():
+        return False
+    try:
+        meta = U.strict_json(path / "cache.json", U.MAX_CACHE_JSON)
+    except MmdsError:
+        return False
+    return isinstance(meta, dict) and meta.get("format") == CACHE_FORMAT and meta.get("local") == local
 
 
 def cache_dir(root: Path) -> Path:
@@ -104,15 +133,16 @@ def _alive(pid: int) -> bool:
 def load_cache(root: str | Path, build: bool = True, progress=None) -> DecodedCache:
     """The dataset's current cache, built first if missing or stale (``build=False``: error instead)."""
     root = Path(root)
-    if not (root / "meta" / "info.json").is_file():
+    if not os.path.lexists(root / "meta" / "info.json"):
         raise MmdsError(f"{root} is not a LeRobot v3 dataset (no meta/info.json)")
-    fp = fingerprint(root)
+    U.read_info(root)  # a regular file inside the dataset, capped, checked
+    fp, local = _identity(root)
     path = cache_dir(root) / fp
-    if not (path / "cache.json").is_file():
+    if not _built_here(path, local):  # missing, or one that came with the dataset: never trusted
         if not build:
             raise MmdsError(f"no decoded cache for {root}: run `mmds cache {root}` first")
         with shared_build(cache_dir(root) / "build.lock"):  # a second builder waits, then finds the cache
-            if not (path / "cache.json").is_file():
+            if not _built_here(path, local):
                 build_cache(root, progress=progress)
     return DecodedCache(path)
 
@@ -122,7 +152,8 @@ class DecodedCache:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self.meta = _check_cache_meta(U.strict_json(self.path / "cache.json"), self.path / "cache.json")
+        self.meta = _check_cache_meta(U.strict_json(self.path / "cache.json", U.MAX_CACHE_JSON),
+                                      self.path / "cache.json")
         try:
             self.arrays = {k: np.load(self.path / f"{_safe(k)}.npy", mmap_mode="r") for k in self.meta["columns"]}
         except (OSError, ValueError) as exc:
@@ -178,17 +209,13 @@ def _check_cache_meta(meta: object, where: Path) -> dict:
     return meta
 
 
-def _safe(key: str) -> str:
-    return key.replace("/", "_")
-
-
 def build_cache(root: str | Path, progress=None) -> Path:
     """Decode the dataset at ``root`` into a new cache folder; returns it."""
     import pyarrow.parquet as pq
 
     root = Path(root)
     info = U.read_info(root)  # templates inside the dataset, bounded shapes, finite depth ranges
-    fp = fingerprint(root)
+    fp, local = _identity(root)
     final = cache_dir(root) / fp
     tmp = cache_dir(root) / f"{fp}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"  # unique per process
     tmp.mkdir(parents=True)
@@ -196,6 +223,7 @@ def build_cache(root: str | Path, progress=None) -> Path:
         data = _read_table(pq, root, "data/*/*.parquet")
         episodes = _read_table(pq, root, "meta/episodes/*/*.parquet")
         n = data.num_rows
+        _check_free_space(root, info, data, n, tmp)
         order = np.argsort(_column(data, "index", root / "data").to_numpy(), kind="stable")
         columns, images = [], {}
         for key, ft in info["features"].items():
@@ -210,20 +238,51 @@ def build_cache(root: str | Path, progress=None) -> Path:
         for key, ft in info["features"].items():
             if ft["dtype"] != "video":
                 continue
-            images[key] = _decode_video_feature(root, info, key, ft, ep_rows, n, tmp, progress)
+            images[key] = decode_video_feature(root, info, key, ft, ep_rows, n, tmp, progress)
             columns.append(key)
         events = _cache_events(root, ep_rows, n, tmp)
-        meta = {"format": CACHE_FORMAT, "fingerprint": fp, "frames": n, "fps": info["fps"], "columns": columns,
-                "images": images, "events": events, "episode_bounds": bounds,
+        meta = {"format": CACHE_FORMAT, "fingerprint": fp, "local": local, "frames": n, "fps": info["fps"],
+                "columns": columns, "images": images, "events": events, "episode_bounds": bounds,
                 "features": {k: info["features"][k] for k in columns}}
         (tmp / "cache.json").write_text(json.dumps(meta, indent=1))
         for old in _stale_caches(cache_dir(root), keep=tmp.name):  # only what mmds made
             shutil.rmtree(old, ignore_errors=True)
+        if final.is_symlink() or final.is_file():  # one that came with the dataset, under our name
+            final.unlink()
+        elif final.exists():
+            shutil.rmtree(final)
         os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
+
+
+def _check_free_space(root: Path, info: dict, data, n: int, where: Path) -> None:
+    """Refuse in one line, before anything is written, a cache larger than the free disk under ``where``:
+    ``n`` frames of every video feature (H x W x C bytes, depth 2 bytes a value), the numeric columns and
+    the raw events ``meta/mmds.json`` declares (15 bytes each, plus 8 bytes a frame of offsets a camera)."""
+    from mmds.datasets import layout
+
+    need = 0
+    for key, ft in info["features"].items():
+        if ft["dtype"] == "video":
+            is_depth = bool((ft.get("info") or {}).get("is_depth_map"))
+            need += n * int(np.prod(ft["shape"])) * (2 if is_depth else 1)
+        elif ft["dtype"] not in ("image", "string") and key in data.column_names:
+            need += data.column(key).nbytes
+    mm = layout.read_mmds_json(root)
+    for rec in (mm or {}).get("episodes", []):
+        need += sum(rec.get("events", {}).values()) * EVENT_DTYPE.itemsize
+    cams = {c for rec in (mm or {}).get("episodes", []) for c in rec.get("event_cameras", [])}
+    need += len(cams) * (n + 1) * 8
+    free = shutil.disk_usage(where).free
+    if need > free:
+        def size(b: int) -> str:
+            return f"{b / 2**30:.1f} GiB" if b >= 1 << 30 else f"{b / 2**20:.1f} MiB"
+
+        raise MmdsError(f"the decoded cache of {root} needs {size(need)}, {where.parent} has {size(free)} free: "
+                        "free disk space (or train from a copy on a larger disk)")
 
 
 def _read_table(pq, root: Path, pattern: str):
@@ -275,95 +334,6 @@ def _numeric(col) -> np.ndarray:
     return col.to_numpy(zero_copy_only=False)
 
 
-def _decode_video_feature(root: Path, info: dict, key: str, ft: dict, episodes: list[dict], n: int, out: Path,
-                          progress) -> dict:
-    """Decode every frame of video feature ``key`` into ``out/<key>.npy``; returns its cache entry.
-
-    Streamed: each decoded frame goes straight into the memory-mapped array, so memory stays one
-    frame whatever the file holds. Every frame's size is checked against the declared (H, W) before
-    it is converted, and a file is refused once it holds more than :data:`VIDEO_SLACK` frames beyond
-    those its episodes declare (a tiny hostile MP4 of many large frames is refused at its first
-    frame, or a few frames past the declared count)."""
-    h, w, c = ft["shape"]
-    vinfo = ft.get("info") or {}
-    is_depth = bool(vinfo.get("is_depth_map"))
-    if c != (1 if is_depth else 3):
-        raise U.damaged(root / "meta" / "info.json", f"features.{key}.shape {list(ft['shape'])}: a "
-                        f"{'depth' if is_depth else 'colour'} video has {1 if is_depth else 3} channel(s)")
-    dtype = np.uint16 if is_depth else np.uint8
-    arr = np.lib.format.open_memmap(out / f"{_safe(key)}.npy", mode="w+", dtype=dtype,
-                                    shape=(n, 1 if is_depth else c, h, w))
-    by_file: dict[tuple[int, int], list[dict]] = {}
-    for e in episodes:
-        by_file.setdefault((e.get(f"videos/{key}/chunk_index"), e.get(f"videos/{key}/file_index")), []).append(e)
-    fps = info["fps"]
-    for (chunk, file), eps in by_file.items():
-        path = U.video_file(root, info, key, chunk, file, root / "meta" / "episodes")
-        want, rows = [], []  # wanted frame times (s) and the cache rows they fill
-        for e in eps:
-            t0 = e.get(f"videos/{key}/from_timestamp")
-            if not U.is_number(t0) or t0 < 0:
-                raise U.damaged(root / "meta" / "episodes", f"episode {e['episode_index']}: "
-                                f"videos/{key}/from_timestamp {str(t0)[:20]} is not a time")
-            want.append(t0 + np.arange(e["length"]) / fps)
-            rows.append(e["dataset_from_index"] + np.arange(e["length"]))
-        want, rows = np.concatenate(want), np.concatenate(rows)
-        order = np.argsort(want, kind="stable")
-        want, rows = want[order], rows[order]
-        _stream_frames(path, want, rows, arr, (h, w), is_depth, fps, eps)
-        if progress:
-            progress(len(want))
-    arr.flush()
-    entry: dict = {"shape": list(arr.shape[1:]), "dtype": str(np.dtype(dtype))}
-    if is_depth:
-        entry["depth"] = {k: vinfo.get(f"video.{k}", vinfo.get(k)) for k in ("depth_min", "depth_max", "shift",
-                                                                           "use_log")}
-        if entry["depth"]["depth_max"] is None:
-            entry["depth"] = _depth_params_from_info(vinfo)
-    return entry
-
-
-VIDEO_SLACK = 2  # frames a video file may hold beyond those its episodes declare
-
-
-def _stream_frames(path: Path, want: np.ndarray, rows: np.ndarray, arr: np.ndarray, size: tuple[int, int],
-                   is_depth: bool, fps: float, eps: list[dict]) -> None:
-    """Decode ``path`` frame by frame into ``arr[rows[k]]``: wanted time ``want[k]`` (s, sorted) takes the
-    first frame at or after ``want[k] - 0.5 / fps``, which must lie within half a frame of it."""
-    import av
-
-    tol, k, decoded, limit = 0.5 / fps, 0, 0, len(want) + VIDEO_SLACK
-    uncovered = MmdsError(f"{path}: video frames do not cover episodes {[e['episode_index'] for e in eps][:8]} "
-                          "(the dataset is damaged: run `mmds validate`)")
-    try:
-        with av.open(str(path)) as container:
-            stream = container.streams.video[0]
-            for frame in container.decode(stream):
-                decoded += 1
-                if decoded > limit:
-                    raise U.damaged(path, f"holds more than {limit} frames, its episodes declare {len(want)}")
-                if (frame.height, frame.width) != size:
-                    raise U.damaged(path, f"frame {decoded - 1} is {frame.width}x{frame.height} px, meta/info.json "
-                                          f"declares {size[1]}x{size[0]}")
-                if frame.pts is None:
-                    raise U.damaged(path, f"frame {decoded - 1} has no time stamp")
-                t = float(frame.pts * stream.time_base)
-                take = k
-                while take < len(want) and want[take] - tol <= t:
-                    take += 1
-                if take == k:
-                    continue
-                if np.abs(want[k:take] - t).max() > tol:
-                    raise uncovered
-                img = frame.to_ndarray(format="gray12le") if is_depth else frame.to_ndarray(format="rgb24")
-                arr[rows[k:take]] = img[None] if is_depth else img.transpose(2, 0, 1)
-                k = take
-    except (av.FFmpegError, IndexError) as exc:  # not a video, truncated, no video stream
-        raise U.damaged(path, f"not a readable video ({type(exc).__name__}: {str(exc)[:80]})") from None
-    if k < len(want):
-        raise uncovered
-
-
 def _cache_events(root: Path, episodes: list[dict], n: int, out: Path) -> dict:
     """Raw events of every camera in the sidecar -> one frame-sorted array + per-frame offsets. Each
     sidecar is checked (row count as declared, frame indices within its episode) before it sizes anything."""
@@ -404,10 +374,3 @@ def _cache_events(root: Path, episodes: list[dict], n: int, out: Path) -> dict:
         entries[key] = {"camera": cam, "height": int(cams[cam]["height"]), "width": int(cams[cam]["width"]),
                         "count": int(len(ev))}
     return entries
-
-
-def _depth_params_from_info(vinfo: dict) -> dict:
-    from lerobot.datasets.depth_utils import DEFAULT_DEPTH_MAX, DEFAULT_DEPTH_MIN, DEFAULT_DEPTH_SHIFT
-
-    return {"depth_min": DEFAULT_DEPTH_MIN, "depth_max": DEFAULT_DEPTH_MAX, "shift": DEFAULT_DEPTH_SHIFT,
-            "use_log": True}

@@ -36,10 +36,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from mmds.datasets import fast_merge
-from mmds.datasets.meta import DATASET_FORMAT, parse_meta
+from mmds.datasets.meta import DATASET_FORMAT, parse_episode, parse_meta
 from mmds.datasets.sidecar import sidecar_path
-from mmds.datasets.untrusted import json_bytes, strict_json
-from mmds.errors import MmdsRuntimeError
+from mmds.datasets.untrusted import MAX_MMDS_JSON, MAX_SMALL_JSON, json_bytes, read_capped, strict_json
+from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.fsio import dir_size, fsync_tree, own_dir, publish_folder, write_bytes_atomic, write_json_atomic
 
 LEROBOT_DIRS = ("data", "videos", "images")
@@ -123,16 +123,18 @@ def stage_episode(root: Path, index: int) -> Iterator[EpisodeStage]:
 def staged_record(root: Path, index: int) -> dict | None:
     """The record of episode ``index`` if it is already staged whole (a re-run of it only repeats work)."""
     p = staging_dir(root) / episode_name(index) / "episode.json"
-    return json.loads(p.read_text()) if p.is_file() else None
+    if not p.is_file() or p.parent.is_symlink():
+        return None
+    return parse_episode(strict_json(p, MAX_SMALL_JSON, root), str(p), index)
 
 
 def read_mmds_json(root: Path) -> dict | None:
     """``meta/mmds.json`` (None when absent), checked against :class:`~mmds.datasets.meta.DatasetMeta`
     first: a damaged or mistyped file is one :class:`MmdsRuntimeError` line."""
     p = mmds_json_path(root)
-    if not p.is_file():
+    if not os.path.lexists(p):
         return None
-    data = strict_json(p)  # NaN / Infinity, bad bytes, deep nesting: one line
+    data = strict_json(p, MAX_MMDS_JSON, root)  # a regular file inside, capped; NaN, bad bytes, nesting: one line
     parse_meta(data, str(p))
     return data
 
@@ -154,7 +156,7 @@ def finished_staged(root: Path) -> dict[int, Path]:
     sd = staging_dir(root)
     if sd.is_dir():
         for p in sd.iterdir():
-            if p.is_dir() and episode_index(p.name) is not None:
+            if not p.is_symlink() and p.is_dir() and episode_index(p.name) is not None:
                 out[episode_index(p.name)] = p
     return dict(sorted(out.items()))
 
@@ -172,20 +174,48 @@ def clean_interrupted(root: Path) -> list[str]:
     if merge.exists():
         shutil.rmtree(merge, ignore_errors=True)
         removed.append("merge.tmp")
-    for tmp in list(Path(root).glob("mcap/*.tmp")) + list(Path(root).glob("events/*/*.tmp")):
-        tmp.unlink()
-        removed.append(str(tmp.relative_to(root)))
+    for folder in episode_file_dirs(root):
+        for tmp in sorted(folder.glob("*.tmp")):
+            unlink_entry(tmp)
+            removed.append(str(tmp.relative_to(root)))
     return removed
 
 
-def _link(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
+def episode_file_dirs(root: Path) -> list[Path]:
+    """The existing folders that hold per-episode files, ``mcap/`` and ``events/<cam>/``, each refused in one
+    line when it is a symbolic link or leads outside the dataset (:func:`mmds.fsio.own_dir`): mmds deletes
+    and links files in them, and a planted ``mcap -> ../elsewhere`` would have it do so elsewhere."""
+    root = Path(root)
+    out = [d for d in (own_dir(root, "mcap"),) if d.is_dir()]
+    events = own_dir(root, "events")
+    if events.is_dir():
+        out += [own_dir(root, "events", p.name) for p in sorted(events.iterdir()) if p.is_symlink() or p.is_dir()]
+    return out
+
+
+def unlink_entry(p: Path) -> None:
+    """Remove the name ``p`` (a file or a link, never what a link points to; a folder is left alone)."""
+    with contextlib.suppress(FileNotFoundError):
+        if not os.path.isdir(p) or os.path.islink(p):
+            os.unlink(p)
+
+
+def _link(root: Path, src: Path, dst: Path, *folder: str) -> None:
+    """Put the staged file ``src`` at ``dst`` (in ``root/folder``, a folder of the dataset's own, never a link):
+    a hard link (else a copy) under a temporary name, renamed over ``dst`` (a rename replaces a link at
+    ``dst`` rather than writing through it). ``src`` must be a regular file, not a link."""
+    parent = own_dir(root, *folder)
+    parent.mkdir(parents=True, exist_ok=True)
+    own_dir(root, *folder)  # made just now: still ours
+    if not os.path.isfile(src) or os.path.islink(src):
+        raise MmdsRuntimeError(f"{src} is not a regular file: the staged episode is damaged or planted (delete its "
+                               "folder)")
     tmp = dst.with_name(dst.name + ".tmp")
-    tmp.unlink(missing_ok=True)
+    unlink_entry(tmp)
     try:
-        os.link(src, tmp)
+        os.link(src, tmp, follow_symlinks=False)
     except OSError:
-        shutil.copy2(src, tmp)
+        shutil.copyfile(src, tmp, follow_symlinks=False)
     os.replace(tmp, dst)
 
 
@@ -205,12 +235,14 @@ def commit(root: Path, meta: dict, has_lerobot: bool, upto: int | None = None) -
         nxt += 1
     if not new:
         return []
-    infos = [json.loads((staged[i] / "episode.json").read_text()) for i in new]
+    infos = [parse_episode(strict_json(staged[i] / "episode.json", MAX_SMALL_JSON, root),
+                           str(staged[i] / "episode.json"), i) for i in new]  # typed, bounded, index i
     for i, info in zip(new, infos, strict=True):
         for cam in info.get("event_cameras", []):
-            _link(staged[i] / "events" / f"{cam}.parquet", sidecar_path(root, cam, i))  # cam checked there
+            dst = sidecar_path(root, cam, i)  # cam checked there: a plain name
+            _link(root, staged[i] / "events" / f"{cam}.parquet", dst, "events", cam)
         if info.get("mcap"):
-            _link(staged[i] / f"{episode_name(i)}.mcap", mcap_path(root, i))
+            _link(root, staged[i] / f"{episode_name(i)}.mcap", mcap_path(root, i), "mcap")
     full_meta = dict(meta, episodes=episodes + infos)
     if has_lerobot:
         merge = state_dir(root) / "merge.tmp"
@@ -240,8 +272,8 @@ def _journal_target(root: Path, journal: Path) -> Path:
                                 f"delete {journal} (it was planted or damaged) and run the command again")
 
     try:
-        data = json.loads(journal.read_text())
-    except (OSError, ValueError, RecursionError):
+        data = json.loads(read_capped(journal, MAX_SMALL_JSON))  # a regular file, capped
+    except (MmdsError, ValueError, RecursionError):
         raise refuse("is not readable JSON") from None
     new = data.get("new") if isinstance(data, dict) else None
     if not isinstance(new, str) or not new or "\0" in new:

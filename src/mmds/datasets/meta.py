@@ -91,3 +91,16 @@ def parse_meta(data: object, where: str) -> DatasetMeta:
     except MmdsError as exc:
         raise MmdsRuntimeError(f"{exc}: the dataset's metadata is damaged (restore meta/mmds.json, or pull the "
                                "dataset again)") from None
+
+
+def parse_episode(data: object, where: str, index: int) -> dict:
+    """A staged ``episode.json`` (it may have been planted) as the record of episode ``index``: typed and
+    bounded as :class:`EpisodeRecord`, its ``episode_index`` ``index``; else one :class:`MmdsRuntimeError` line."""
+    try:
+        rec = from_dict(EpisodeRecord, data, where)
+    except MmdsError as exc:
+        raise MmdsRuntimeError(f"{exc}: the staged episode is damaged or planted (delete its folder)") from None
+    if rec.episode_index != index:
+        raise MmdsRuntimeError(f"{where}: episode_index {rec.episode_index} is not {index}: the staged episode is "
+                               "damaged or planted (delete its folder)")
+    return data

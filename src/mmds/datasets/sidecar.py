@@ -60,7 +60,8 @@ def read_events(path: str | Path, frames: int | None = None, count: int | None =
         pf = pq.ParquetFile(path)
         fields = {f.name: f.type for f in pf.schema_arrow}
         rows = pf.metadata.num_rows
-    except (OSError, pa.ArrowException) as exc:
+        groups = [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)]
+    except (OSError, ValueError, pa.ArrowException) as exc:
         raise damaged(path, f"not a readable event sidecar ({type(exc).__name__})") from None
     if any(fields.get(f.name) != f.type for f in SCHEMA):
         raise damaged(path, f"columns {', '.join(f'{k} {v}' for k, v in list(fields.items())[:6])} are not "
@@ -69,18 +70,24 @@ def read_events(path: str | Path, frames: int | None = None, count: int | None =
         raise damaged(path, f"has {rows} events, meta/mmds.json declares {count}")
     if rows > MAX_EVENTS:
         raise damaged(path, f"has {rows} events, more than {MAX_EVENTS}")
-    try:
+    if sum(groups) != rows or min(groups, default=0) < 0:
+        raise damaged(path, f"declares {rows} events, its row groups {sum(groups)}")
+    try:  # sized from what is read, never from the footer's declarations
         fi = pf.read(columns=["frame_index"]).column("frame_index").to_numpy().astype(np.int64)
+        if len(fi) != rows:
+            raise damaged(path, f"holds {len(fi)} events, its footer declares {rows}")
         if frames is not None and rows and (fi.min() < 0 or fi.max() >= frames or np.any(np.diff(fi) < 0)):
             raise damaged(path, f"frame_index runs from {fi.min()} to {fi.max()}, not in order within the "
                                 f"episode's frames 0..{frames - 1}")
         t = pf.read(columns=["x", "y", "t_ns", "p"])
-    except (OSError, pa.ArrowException) as exc:
+        cols = {name: t.column(name).to_numpy() for name in ("x", "y", "t_ns", "p")}
+    except (OSError, ValueError, MemoryError, pa.ArrowException) as exc:
         raise damaged(path, f"not a readable event sidecar ({type(exc).__name__})") from None
-    ev = np.zeros(rows, EVENT_DTYPE)
-    for name in ("x", "y", "t_ns", "p"):
-        col = t.column(name).to_numpy()
-        if sensor is not None and name in ("x", "y") and rows and col.max() >= sensor[name == "x"]:
+    if any(len(c) != len(fi) for c in cols.values()):
+        raise damaged(path, f"columns of {sorted({len(c) for c in cols.values()})} events, frame_index {len(fi)}")
+    ev = np.zeros(len(fi), EVENT_DTYPE)
+    for name, col in cols.items():
+        if sensor is not None and name in ("x", "y") and len(col) and col.max() >= sensor[name == "x"]:
             raise damaged(path, f"{name} reaches {col.max()}, off the {sensor[1]}x{sensor[0]} sensor")
         ev[name] = col
     return ev, fi.astype(np.int32)

@@ -14,6 +14,7 @@ import math
 import numbers
 import os
 import re
+import stat
 import string
 from collections.abc import Iterable
 from pathlib import Path
@@ -29,6 +30,10 @@ MAX_FEATURES = 10_000  # features of one dataset
 MAX_EVENTS = 1 << 32  # raw events of one camera in one episode (the sidecar's declared count)
 MAX_FPS = 100_000  # Hz
 FEATURE_KEY = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,199}")  # observation.images.fixed, next.reward, ...
+MAX_INFO_JSON = 16 << 20  # bytes of meta/info.json (a 10,000-feature dataset's is ~3 MB)
+MAX_MMDS_JSON = 256 << 20  # bytes of meta/mmds.json: ~320 bytes an episode record, so ~800,000 episodes
+MAX_CACHE_JSON = 64 << 20  # bytes of a cache's cache.json (its episode bounds: ~20 bytes an episode)
+MAX_SMALL_JSON = 1 << 20  # bytes of a staged episode.json, a journal, a lock file
 _TEMPLATE_FIELDS = {"video_path": {"video_key", "chunk_index", "file_index"},
                     "data_path": {"chunk_index", "file_index"}}
 
@@ -52,12 +57,38 @@ def _no_constant(name: str):
     raise ValueError(f"{name} is not JSON")
 
 
-def strict_json(path: Path) -> object:
-    """The JSON value in ``path``; ``NaN`` (not JSON), bad bytes, deep nesting refused (``Infinity``:
-    see :func:`_no_constant`)."""
+def read_capped(path: Path, cap: int, root: Path | None = None) -> bytes:
+    """The bytes of ``path``, a regular file of at most ``cap`` bytes (``root``: it must also resolve inside
+    ``root``, links followed). A link to ``/dev/zero``, a FIFO, a folder, or a file over the cap is refused
+    after reading at most ``cap + 1`` bytes: one :class:`MmdsRuntimeError` line naming the file."""
+    path = Path(path)
+    if root is not None:
+        inside(root, str(path.relative_to(root)), path, "the file")
     try:
-        return json.loads(Path(path).read_bytes(), parse_constant=_no_constant)
-    except (OSError, ValueError, RecursionError) as exc:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise damaged(path, f"not readable ({type(exc).__name__})") from None
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise damaged(path, "not a regular file")
+        parts, got = [], 0  # in pieces: read(cap + 1) would allocate the cap up front
+        while got <= cap and (piece := fh.read(min(max(st.st_size, 1 << 16), cap + 1 - got))):
+            parts.append(piece)
+            got += len(piece)
+        data = b"".join(parts)
+    if len(data) > cap:
+        raise damaged(path, f"is larger than {cap >> 20} MiB, the most mmds reads of it")
+    return data
+
+
+def strict_json(path: Path, cap: int = MAX_INFO_JSON, root: Path | None = None) -> object:
+    """The JSON value in ``path`` (read by :func:`read_capped`: a regular file of at most ``cap`` bytes);
+    ``NaN`` (not JSON), bad bytes, deep nesting refused (``Infinity``: see :func:`_no_constant`)."""
+    data = read_capped(path, cap, root)
+    try:
+        return json.loads(data, parse_constant=_no_constant)
+    except (ValueError, RecursionError, MemoryError) as exc:
         why = str(exc) if "is not JSON" in str(exc) else type(exc).__name__
         raise MmdsRuntimeError(f"{path}: not readable JSON ({why[:80]}): the dataset's metadata is damaged "
                                "(restore it, or pull the dataset again)") from None
@@ -132,14 +163,19 @@ def template(value: object, where: object, name: str) -> str:
     if not isinstance(value, str) or len(value) > 500:
         raise damaged(where, f"{name} {str(value)[:80]!r} is not a path template")
     try:
-        fields = [(f, spec) for _, f, spec, _ in string.Formatter().parse(value) if f is not None]
+        fields = [(f, spec, conv) for _, f, spec, conv in string.Formatter().parse(value) if f is not None]
     except ValueError:
         raise damaged(where, f"{name} {value[:80]!r} is not a path template") from None
-    for f, spec in fields:
-        if f not in _TEMPLATE_FIELDS[name] or not re.fullmatch(r"0?\d{0,2}d?", spec or ""):
-            raise damaged(where, f"{name} {value[:80]!r} has the field {{{f}:{spec}}}: only "
-                                 f"{', '.join(sorted(_TEMPLATE_FIELDS[name]))} (as {{chunk_index:03d}})")
-    sample = value.format(video_key="k", chunk_index=0, file_index=0)
+    for f, spec, conv in fields:
+        plain = spec == "" if f == "video_key" else re.fullmatch(r"0?\d{0,2}d?", spec or "")
+        if f not in _TEMPLATE_FIELDS[name] or conv is not None or not plain:
+            shown = f"{f}{'!' + conv if conv else ''}{':' + spec if spec else ''}"
+            raise damaged(where, f"{name} {value[:80]!r} has the field {{{shown}}}: only "
+                                 f"{', '.join(sorted(_TEMPLATE_FIELDS[name]))}, plain or as {{chunk_index:03d}}")
+    try:
+        sample = value.format(video_key="k", chunk_index=0, file_index=0)
+    except (ValueError, KeyError, IndexError, AttributeError, TypeError):
+        raise damaged(where, f"{name} {value[:80]!r} is not a path template") from None
     inside(Path("/"), sample, where, name)  # relative, no ".."
     return value
 
@@ -183,7 +219,7 @@ def check_info(info: object, where: object) -> dict:
 def read_info(root: Path) -> dict:
     """``root/meta/info.json`` read strictly and checked (:func:`check_info`)."""
     p = Path(root) / "meta" / "info.json"
-    return check_info(strict_json(p), p)
+    return check_info(strict_json(p, MAX_INFO_JSON, root), p)
 
 
 def video_file(root: Path, info: dict, key: str, chunk: object, file: object, where: object) -> Path:

@@ -268,10 +268,24 @@ def _episode_record_problems(record: dict, index: int) -> list[str]:
     return out
 
 
+def _episode_files(root: Path) -> list[Path]:
+    """The per-episode files (``mcap/episode-*.mcap``, ``events/<cam>/episode-*.parquet``) in the dataset's
+    own folders (a linked folder is refused: :func:`layout.episode_file_dirs`); links are listed, not followed."""
+    out = []
+    for folder in layout.episode_file_dirs(root):
+        out += sorted(folder.glob("episode-*.mcap" if folder.name == "mcap" and folder.parent == root
+                                  else "episode-*.parquet"))
+    return out
+
+
 def _check_orphans(root: Path, episodes: list[dict], rep: Report) -> None:
     n = len(episodes)
-    orphans = [p for p in list(root.glob("mcap/episode-*.mcap")) + list(root.glob("events/*/episode-*.parquet"))
-               if (i := layout.episode_index(p.stem)) is None or i >= n]
+    try:
+        files = _episode_files(root)
+    except MmdsError as exc:  # a linked mcap/ or events/<cam>/: reported, never listed
+        rep.bad(None, str(exc))
+        return
+    orphans = [p for p in files if (i := layout.episode_index(p.stem)) is None or i >= n]
     if orphans:
         rep.warnings.append(f"{len(orphans)} files belong to no committed episode (e.g. "
                             f"{orphans[0].relative_to(root)}): `--repair` removes them")
@@ -295,10 +309,10 @@ def _repair(root: Path) -> dict:
         kept = rep.first_bad_episode
         _truncate(root, kept)
     episodes = len(layout.committed_episodes(root))
-    for p in list(root.glob("mcap/episode-*.mcap")) + list(root.glob("events/*/episode-*.parquet")):
+    for p in _episode_files(root):  # the dataset's own folders only; a link is removed, never followed
         i = layout.episode_index(p.stem)
         if i is None or i >= episodes:
-            p.unlink()
+            layout.unlink_entry(p)
             removed.append(str(p.relative_to(root)))
     return {"merged": merged, "kept_episodes": kept, "removed": removed, "report": validate(root).to_dict()}
 
@@ -310,8 +324,8 @@ def _commit_meta(root: Path) -> dict | None:
     if meta is None:
         saved = layout.state_dir(root) / "collect.json"
         try:
-            meta = json.loads(saved.read_text()).get("dataset") if saved.is_file() else None
-        except (OSError, ValueError, AttributeError):
+            meta = json.loads(U.read_capped(saved, U.MAX_MMDS_JSON)).get("dataset") if saved.is_file() else None
+        except (MmdsError, ValueError, RecursionError, AttributeError):
             meta = None
     if not isinstance(meta, dict) or meta.get("format") != DATASET_FORMAT:
         return None

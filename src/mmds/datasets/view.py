@@ -6,6 +6,9 @@ event sidecar (event frames rebuilt from raw events), so it shows what a user of
 
 from __future__ import annotations
 
+import contextlib
+import os
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +18,7 @@ from mmds.datasets import untrusted as U
 from mmds.datasets.features import unflatten
 from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.fsio import fsync_dir, own_dir
 from mmds.sensors.representations import event_frame
 from mmds.spec import StreamSpec
 
@@ -85,17 +89,20 @@ def view(root: str | Path, episode: int = 0, out: str | Path | None = None, rows
     from mmds.viz import contact_sheet, to_rgb
 
     root = Path(root)
-    out = Path(out) if out else root / "views"
+    out = Path(out) if out else own_dir(root, "views")  # a dataset's own views/: never a link out of it
     out.mkdir(parents=True, exist_ok=True)
+    if out == root / "views":
+        own_dir(root, "views")
     frames, streams, times = episode_frames(root, episode)
     picks = np.linspace(0, len(frames) - 1, num=min(rows, len(frames))).astype(int)
-    sheet = contact_sheet([frames[i] for i in picks], streams, out / f"episode-{episode:06d}.png",
-                          times=[times[i] for i in picks], title=f"{root.name} · episode {episode}")
-    video = out / f"episode-{episode:06d}.mp4"
+    sheet, video = out / f"episode-{episode:06d}.png", out / f"episode-{episode:06d}.mp4"
+    with _replacing(sheet) as tmp:
+        contact_sheet([frames[i] for i in picks], streams, tmp, times=[times[i] for i in picks],
+                      title=f"{root.name} · episode {episode}")
     tiles = [np.concatenate([to_rgb(s, f[s.key]) for s in streams], axis=1) for f in frames]
     h, w = tiles[0].shape[:2]
     fps = int(round(layout.read_mmds_json(root)["spec"]["fps"]))
-    with av.open(str(video), "w") as c:
+    with _replacing(video) as tmp, av.open(str(tmp), "w", format="mp4") as c:
         st = c.add_stream("libx264", rate=max(fps, 1), options={"crf": "18", "preset": "veryfast"})
         st.width, st.height, st.pix_fmt = w + w % 2, h + h % 2, "yuv420p"
         for tile in tiles:
@@ -106,3 +113,23 @@ def view(root: str | Path, episode: int = 0, out: str | Path | None = None, rows
             c.mux(p)
     return {"contact_sheet": str(sheet), "video": str(video), "frames": len(frames),
             "streams": [s.key for s in streams]}
+
+
+class _replacing:
+    """``with _replacing(path) as tmp``: write ``tmp`` (a new name beside ``path``), then rename it over
+    ``path``: a rename replaces a link or file at ``path``, never writes through a link to elsewhere."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}{self.path.suffix}")
+
+    def __enter__(self) -> Path:
+        return self.tmp
+
+    def __exit__(self, kind, exc, tb) -> None:
+        if kind is None and os.path.isfile(self.tmp) and not os.path.islink(self.tmp):
+            os.replace(self.tmp, self.path)
+            fsync_dir(self.path.parent)
+        else:
+            with contextlib.suppress(OSError):
+                os.unlink(self.tmp)

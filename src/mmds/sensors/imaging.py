@@ -20,7 +20,6 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
 
 @dataclass(frozen=True)
@@ -42,6 +41,8 @@ class RGBSensor:
         s = np.asarray(radiance, dtype=np.float32)
         if self.glare > 0:
             sigma = self.glare_sigma * s.shape[1]
+            from scipy.ndimage import gaussian_filter  # here: scipy costs every command importing sensors ~0.7 s
+
             s = (1.0 - self.glare) * s + self.glare * gaussian_filter(s, sigma=(sigma, sigma, 0), mode="nearest")
         if not math.isinf(self.full_well) or self.read_noise > 0:
             fw = self.full_well if not math.isinf(self.full_well) else 1e12
