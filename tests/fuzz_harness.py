@@ -242,17 +242,19 @@ def fuzz(target: str, strategy, body, examples: int = SHORT_EXAMPLES) -> int:
     MMDS_FUZZ_SECONDS fresh seeds until the time is up. Returns how many inputs ran."""
     ran = [0]
 
-    def counted(v):
-        ran[0] += 1
-        body(v)
+    def counted():  # a fresh function for each decoration (hypothesis decorates a function once)
+        def run(v):
+            ran[0] += 1
+            body(v)
+        return run
 
     common = dict(deadline=None, database=None, suppress_health_check=list(HealthCheck), print_blob=True)
     if not FUZZ_SECONDS:
-        given(strategy)(settings(max_examples=examples, derandomize=True, **common)(counted))()
+        given(strategy)(settings(max_examples=examples, derandomize=True, **common)(counted()))()
     else:
         t_end, k = time.monotonic() + FUZZ_SECONDS, int(time.time())
         while time.monotonic() < t_end:
-            given(strategy)(settings(max_examples=25, **common)(seed(k)(counted)))()
+            given(strategy)(settings(max_examples=25, **common)(seed(k)(counted())))()
             k += 1
     STATS[target]["inputs"] += ran[0]
     _report()

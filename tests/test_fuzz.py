@@ -260,3 +260,21 @@ def test_fuzz_manifest(seeds, ws):
 def test_frames_that_are_not_counts_are_one_line(ws, value):
     o = ws.run("frames", ["eval", "--encoder", "scratch", "--frames", value, "--out", ws.out / "r"])
     assert o.code == 2 and "--frames" in o.stderr, o.stderr
+
+
+# ---- what the long mode found (docs/datasets.md "Fuzzing"), kept as plain cases -----------------
+def test_a_yaml_file_with_a_control_character_is_one_line(ws):
+    f = ws.inp / "file.yaml"
+    f.write_text("\x1f")
+    o = ws.run("found", ["sweep", f, "--dry-run", "--out", ws.out / "s"])
+    assert o.code == 2 and "not valid YAML" in o.stderr, o.stderr
+
+
+@pytest.mark.parametrize("value", [None, "3", -1, 2.5])
+def test_an_info_json_total_that_is_not_a_count_is_reported(seeds, ws, value):
+    d = _copy(seeds["dataset"], ws.inp / "d")
+    info = json.loads((d / "meta" / "info.json").read_text())
+    info["total_episodes"] = value
+    (d / "meta" / "info.json").write_text(json.dumps(info))
+    o = ws.run("found", ["validate", d], may_change=("d/.mmds",))
+    assert o.code == 1 and "total_episodes" in o.stdout + o.stderr, o.stdout + o.stderr

@@ -65,10 +65,12 @@ def load_yaml(text: str, where: str):
             finally:
                 self.depth -= 1
 
-    loader = Loader(text)
+    loader = None
     try:
+        loader = Loader(text)  # its reader refuses control characters already here
         return loader.get_single_data()
     except yaml.YAMLError as exc:
         raise MmdsError(f"{where}: not valid YAML ({str(exc).splitlines()[0] if str(exc) else exc})") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()

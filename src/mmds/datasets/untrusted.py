@@ -29,6 +29,7 @@ MAX_ELEMENTS = 1 << 28  # values in one frame of one feature (a flattened 8192 x
 MAX_FEATURES = 10_000  # features of one dataset
 MAX_EVENTS = 1 << 32  # raw events of one camera in one episode (the sidecar's declared count)
 MAX_FPS = 100_000  # Hz
+MAX_COUNT = 1 << 40  # info.json's totals (episodes, frames, tasks, chunk size)
 FEATURE_KEY = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,199}")  # observation.images.fixed, next.reward, ...
 MAX_INFO_JSON = 16 << 20  # bytes of meta/info.json (a 10,000-feature dataset's is ~3 MB)
 MAX_MMDS_JSON = 256 << 20  # bytes of meta/mmds.json: ~320 bytes an episode record, so ~800,000 episodes
@@ -189,6 +190,9 @@ def check_info(info: object, where: object) -> dict:
     fps = info.get("fps")
     if not is_number(fps) or not 0 < fps <= MAX_FPS:
         raise damaged(where, f"fps {str(fps)[:40]} is not a frame rate in Hz")
+    for k in ("total_episodes", "total_frames", "total_tasks", "chunks_size"):  # lerobot sizes and indexes by them
+        if k in info and not (is_int(info[k]) and 0 <= info[k] <= MAX_COUNT):
+            raise damaged(where, f"{k} {str(info[k])[:40]} is not a count")
     feats = info.get("features")
     if not isinstance(feats, dict) or not 0 < len(feats) <= MAX_FEATURES:
         raise damaged(where, "features is not a mapping of feature name to description")

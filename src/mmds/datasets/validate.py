@@ -104,12 +104,19 @@ def validate(root: str | Path) -> Report:
 
 
 def _check_lerobot(root: Path, meta: dict, info: dict, rep: Report) -> None:
-    episodes = meta["episodes"]
     try:
         ds = lerobot_io.open_dataset(root)
     except Exception as exc:  # any failure to open is a finding, not a crash
         rep.bad(None, f"LeRobot dataset does not load: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
         return
+    try:  # what lerobot read is the dataset's too: a value it left unchecked is a finding, not a crash
+        _check_lerobot_content(root, meta, info, rep, ds)
+    except Exception as exc:  # noqa: BLE001
+        rep.bad(None, f"LeRobot dataset does not read: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
+
+
+def _check_lerobot_content(root: Path, meta: dict, info: dict, rep: Report, ds) -> None:
+    episodes = meta["episodes"]
     want = set(meta.get("features", []))
     have = set(ds.meta.features) - {"timestamp", "frame_index", "episode_index", "index", "task_index"}
     if want and want != have:
