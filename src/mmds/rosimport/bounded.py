@@ -46,7 +46,7 @@ from mmds.datasets.bounded_io import (
     zstd,
 )
 from mmds.errors import MmdsRuntimeError
-from mmds.rosimport.bounded_ros1 import MAX_MAGIC_LINE, ROS1_MAGIC, ROS1_MAGIC_RE, ros1_start, check_ros1
+from mmds.rosimport.bounded_ros1 import MAX_MAGIC_LINE, ROS1_MAGIC, ROS1_MAGIC_RE, check_ros1, ros1_start
 
 __all__ = ["MAX_MAGIC_LINE", "ROS1_MAGIC", "ROS1_MAGIC_RE", "check_ros1", "preflight"]
 
