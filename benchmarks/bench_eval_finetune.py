@@ -12,6 +12,7 @@ where mmds' update spends its time.
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_eval_finetune.py [--batch-size 128] [--updates 8]
     MMDS_MALLOC=default ...   # the same with glibc's default allocator thresholds
     ... --precision fp32      # mmds without bf16 autocast (auto: bf16 where the CPU has AMX / AVX-512 BF16)
+    ... --device cuda         # both agents on the GPU (default cpu)
 """
 
 from __future__ import annotations
@@ -137,7 +138,10 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--hidden", type=int, default=1024)
     ap.add_argument("--precision", default="auto", help="mmds' SAC precision: auto, bf16 or fp32")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (both agents and their batches)")
     args = ap.parse_args()
+    device = torch.device(args.device)
+    cuda = device.type == "cuda"
 
     from mmds import encoders
     from mmds.finetune.observe import to_inputs
@@ -156,33 +160,39 @@ def main() -> None:
             replay.add(rng.uniform(-1, 1, A).astype(np.float32), float(rng.random()), 1.0, {RGB: frames[ep * 200 + t]})
     torch.manual_seed(0)
     ours = SAC(50, A, SACConfig(batch_size=B, hidden=args.hidden, precision=args.precision),
-               encoders.build("conv4", {RGB: 3 * S}, (H, H)))
+               encoders.build("conv4", {RGB: 3 * S}, (H, H))).to(device)
     theirs = DrQV2(3 * S, A, args.hidden)
+    for m in (theirs.encoder, theirs.actor, theirs.critic, theirs.critic_target):
+        m.to(device)  # in place: the optimisers keep their parameters
     gen = torch.Generator().manual_seed(0)
-    x_obs = torch.from_numpy(rng.integers(0, 256, (B, 3 * S, H, H), dtype=np.uint8))
-    x_next = torch.from_numpy(rng.integers(0, 256, (B, 3 * S, H, H), dtype=np.uint8))
-    a, r, d = torch.rand(B, A) * 2 - 1, torch.rand(B, 1), torch.ones(B, 1)
+    x_obs = torch.from_numpy(rng.integers(0, 256, (B, 3 * S, H, H), dtype=np.uint8)).to(device)
+    x_next = torch.from_numpy(rng.integers(0, 256, (B, 3 * S, H, H), dtype=np.uint8)).to(device)
+    a, r, d = (torch.rand(B, A) * 2 - 1).to(device), torch.rand(B, 1).to(device), torch.ones(B, 1).to(device)
 
     def mmds_update():
         b = replay.sample(B, rng)
-        ours.update(to_inputs({RGB: b[f"obs.{RGB}"]}, "cpu"), torch.from_numpy(b["action"]),
-                    torch.from_numpy(b["reward"]), torch.from_numpy(b["discount"]),
-                    to_inputs({RGB: b[f"next.{RGB}"]}, "cpu"), gen=gen)
+        ours.update(to_inputs({RGB: b[f"obs.{RGB}"]}, device), torch.from_numpy(b["action"]).to(device),
+                    torch.from_numpy(b["reward"]).to(device), torch.from_numpy(b["discount"]).to(device),
+                    to_inputs({RGB: b[f"next.{RGB}"]}, device), gen=gen)
 
     def drqv2_update():
         theirs.update(x_obs, a, r, d, x_next)
 
     def rate(fn) -> float:
         fn()  # warm-up
+        if cuda:
+            torch.cuda.synchronize(device)
         t = time.perf_counter()
         for _ in range(args.updates):
             fn()
+        if cuda:
+            torch.cuda.synchronize(device)
         return args.updates / (time.perf_counter() - t)
 
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads; batch {B}, 3 x RGB 84x84, conv 4 x 32, MLP {args.hidden} x 2, "
           f"malloc {'tuned (mmds.perf)' if tuned else 'default'}; mmds {'bf16 autocast' if ours.bf16 else 'fp32'}, "
-          "channels-last encoder, fused Adam; DrQ-v2 fp32")
+          "channels-last encoder, fused Adam; DrQ-v2 fp32; device " + str(device))
     rows = []
     for k in range(args.rounds):
         m, q = rate(mmds_update), rate(drqv2_update)
@@ -193,11 +203,15 @@ def main() -> None:
           f"(paired {statistics.median(a / b for a, b in rows):.2f}x; goal >= 1.5x)")
     from torch.profiler import ProfilerActivity, profile
 
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=activities) as prof:
         for _ in range(3):
             mmds_update()
-    print("where mmds' update spends its time (3 updates, self CPU):")
-    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12, max_name_column_width=40))
+        if cuda:
+            torch.cuda.synchronize(device)
+    key = "self_device_time_total" if cuda else "self_cpu_time_total"
+    print(f"where mmds' update spends its time (3 updates, {'self device' if cuda else 'self CPU'}):")
+    print(prof.key_averages().table(sort_by=key, row_limit=12, max_name_column_width=40))
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ stacked images and re-encodes every sampled batch. Timed after the random-action
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_eval_sac.py [--steps 125] [--sb3-steps 40] [--batch-size 128]
         [--precision auto|bf16|fp32]   # mmds' SAC precision (auto: bf16 where the CPU has AMX / AVX-512 BF16)
+        [--device cpu|cuda]            # both agents' device (default cpu)
 """
 
 from __future__ import annotations
@@ -42,20 +43,21 @@ def export_encoder(path: Path, size: int):
     return path
 
 
-def run_mmds(encoder: Path, out: Path, warmup: int, steps: int, batch: int, precision: str = "auto") -> float:
+def run_mmds(encoder: Path, out: Path, warmup: int, steps: int, batch: int, precision: str = "auto",
+             device: str = "cpu") -> float:
     """Agent steps/s over the training episodes after the warm-up (each cartpole episode: 125 steps)."""
     from mmds.finetune import EvalConfig, evaluate
 
     frames = (warmup + steps) * 8
     evaluate(EvalConfig(encoder=str(encoder), env="dmc:cartpole-swingup", frames=frames, seeds=1,
-                        eval_every=10**9, eval_episodes=1, out=str(out), device="cpu",
+                        eval_every=10**9, eval_episodes=1, out=str(out), device=device,
                         options={"batch_size": batch, "seed_steps": warmup, "precision": precision}))
     rows = [json.loads(x) for x in (out / "seed_0" / "train.jsonl").read_text().splitlines()]
     learning = [r for r in rows if r["frame"] > warmup * 8]
     return statistics.median(r["fps"] / 8 for r in learning)
 
 
-def run_sb3(encoder: Path, warmup: int, steps: int, batch: int) -> float:
+def run_sb3(encoder: Path, warmup: int, steps: int, batch: int, device: str = "cpu") -> float:
     import gymnasium as gym
     import numpy as np
     import torch
@@ -118,7 +120,7 @@ def run_sb3(encoder: Path, warmup: int, steps: int, batch: int) -> float:
     model = SAC("MultiInputPolicy", Stacked(), batch_size=batch, learning_starts=warmup, buffer_size=warmup + steps + 8,
                 learning_rate=1e-3, tau=0.01, gamma=0.99, ent_coef="auto_0.1", train_freq=1, gradient_steps=1,
                 policy_kwargs={"features_extractor_class": Frozen, "share_features_extractor": True,
-                               "net_arch": [1024, 1024]}, device="cpu", seed=0)
+                               "net_arch": [1024, 1024]}, device=device, seed=0)
     clock = Clock()
     model.learn(total_timesteps=warmup + steps, callback=clock)
     return steps / (time.perf_counter() - clock.t)
@@ -132,6 +134,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=128)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--precision", default="auto", help="mmds' SAC precision: auto, bf16 or fp32")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (both agents)")
     args = ap.parse_args()
 
     import torch
@@ -144,11 +147,11 @@ def main() -> None:
         print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
               f"{torch.get_num_threads()} threads; cartpole-swingup RGB + depth 84x84, 3-frame stacks, frozen conv4, "
               f"batch {args.batch_size}, MLP 1024x2; mmds precision {args.precision} "
-              f"(bf16 native here: {native_bf16('cpu')}), SB3 fp32")
+              f"(bf16 native here: {native_bf16(args.device)}), SB3 fp32; device {args.device}")
         ours, theirs, ratios = [], [], []
         for r in range(args.rounds):
-            a = run_mmds(enc, tmp / f"mmds{r}", args.warmup, args.steps, args.batch_size, args.precision)
-            b = run_sb3(enc, args.warmup, args.sb3_steps, args.batch_size)
+            a = run_mmds(enc, tmp / f"mmds{r}", args.warmup, args.steps, args.batch_size, args.precision, args.device)
+            b = run_sb3(enc, args.warmup, args.sb3_steps, args.batch_size, args.device)
             ours.append(a)
             theirs.append(b)
             ratios.append(a / b)

@@ -180,18 +180,21 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
     except (ValueError, UnicodeDecodeError) as exc:
         raise MmdsRuntimeError(f"{cfg_path}: not valid JSON ({str(exc)[:80]})") from None
     check_config(cfg, cfg_path)
+    weights, unread = {}, None
     try:
         weights = load_file(str(path / "model.safetensors"))
     except (RuntimeError, OSError) as exc:
-        raise MmdsRuntimeError(f"{path}: weights do not match encoder.json ({str(exc).splitlines()[0]})") from None
+        unread = exc  # reported after the config's own problems
     try:
         enc = _build_for(weights, cfg["arch"], cfg["streams"], tuple(cfg["image_size"]), **cfg.get("kwargs", {}))
     except (TypeError, ValueError, KeyError, ZeroDivisionError, RuntimeError, MmdsError) as exc:
         raise MmdsRuntimeError(f"{cfg_path}: does not describe an encoder mmds builds ({type(exc).__name__}: "
                                f"{str(exc)[:100]})") from None
     try:
+        if unread is not None:
+            raise unread
         enc.load_state_dict(weights)
-    except RuntimeError as exc:
+    except (RuntimeError, OSError) as exc:
         raise MmdsRuntimeError(f"{path}: weights do not match encoder.json ({str(exc).splitlines()[0]})") from None
     enc.mmds_config = {k: v for k, v in cfg.items()}
     return enc.to(device).eval()

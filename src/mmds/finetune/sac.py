@@ -141,7 +141,8 @@ class Actor(nn.Module):
             return torch.tanh(mu), None
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
         std = log_std.exp()
-        eps = torch.randn(mu.shape, generator=gen, device=mu.device) if gen is not None else torch.randn_like(mu)
+        # the loops' generator lives on the CPU: draw there, then move (CUDA refuses a CPU generator)
+        eps = torch.randn(mu.shape, generator=gen).to(mu.device) if gen is not None else torch.randn_like(mu)
         u = mu + std * eps
         a = torch.tanh(u)
         # log N(u; mu, std) - log |d tanh(u) / du|, summed over action dims
