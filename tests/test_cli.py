@@ -46,6 +46,11 @@ def test_demo_records_every_stream(tmp_path):
     assert (out / "eval" / "scratch" / "seed_0" / "policy" / "policy.json").is_file()
     summary = json.loads((out / "demo.json").read_text())
     assert summary["episodes"] == 2 and summary["frames"] == 12 and summary["versions"]["mujoco"] == "4.0.1"
+    stages = summary["stages"]  # every stage timed, so a regression shows in demo.json and the last lines
+    assert list(stages) == ["recording", "view", "pretrain a2c", "eval a2c-frozen", "eval scratch", "report", "total"]
+    parts = sum(v for k, v in stages.items() if k != "total")
+    assert all(v >= 0 for v in stages.values()) and stages["total"] >= parts - 0.1
+    assert "stages:        recording " in r.stdout
     meta = json.loads((out / "dataset" / "meta" / "mmds.json").read_text())
     assert meta["config"]["seed"] == 0 and meta["spec"]["condition"]["name"] == "normal"
     assert meta["command"][1:3] == ["demo", "--out"]

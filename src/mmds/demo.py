@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import sys
+import time
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,9 +110,14 @@ def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_
         if not (out / "demo.json").is_file() and not (out / "dataset").is_dir():
             raise MmdsError(f"output folder {out} exists and is not an mmds demo: choose an empty or new --out")
         shutil.rmtree(out)
+    t0 = time.perf_counter()
+    stages: dict[str, float] = {}  # seconds per stage (demo.json, and the CLI's last line): a regression shows
     with bars("recording", cfg.episodes * cfg.max_steps, "frames") as advance:
         summary = collect(ccfg, advance or progress)
+    stages["recording"] = time.perf_counter() - t0
+    t = time.perf_counter()
     shown = view(out / "dataset", episode=0, out=out)
+    stages["view"] = time.perf_counter() - t
     result = {"out": str(out.resolve()), "dataset": summary["out"], "episodes": summary["episodes"],
               "frames": summary["frames"], "bytes": summary["bytes"], "seconds": summary["seconds"],
               "contact_sheet": str(Path(shown["contact_sheet"]).resolve()),
@@ -119,7 +125,9 @@ def run_demo(cfg, progress=None, budget: PipelineBudget | None = None, bars=_no_
     budget = budget or PipelineBudget()
     image_mods = [m for m in ("rgb", "depth") if m in cfg.modalities]
     if budget.train and image_mods:
-        result |= _train(cfg, out, budget, image_mods, bars)
+        result |= _train(cfg, out, budget, image_mods, bars, stages)
+    stages["total"] = time.perf_counter() - t0
+    result["stages"] = {k: round(v, 2) for k, v in stages.items()}
     write_json_atomic(out / "demo.json", result)
     return result
 
@@ -143,8 +151,8 @@ def collapse_note(fs: dict, steps: int, frames: int) -> str | None:
             f"(conv4): {HEALTHY_A2C['command']}")
 
 
-def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars) -> dict:
-    """pretrain a2c -> eval (a2c frozen, scratch) -> report."""
+def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars, stages: dict) -> dict:
+    """pretrain a2c -> eval (a2c frozen, scratch) -> report; each stage's seconds into ``stages``."""
     from mmds.envs import make_env
     from mmds.finetune import EvalConfig, evaluate
     from mmds.finetune.report import report
@@ -152,11 +160,13 @@ def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars) 
 
     cam = make_env(cfg.env, modalities=("state",), cameras=cfg.cameras).cameras[0].name
     streams = tuple(f"observation.images.{cam}" + ("_depth" if m == "depth" else "") for m in image_mods)
+    t = time.perf_counter()
     with bars("pretraining a2c", budget.pretrain_steps, "steps") as advance:
         pre = pretrain(PretrainConfig(method="a2c", data=str(out / "dataset"), encoder=budget.encoder,
                                       steps=budget.pretrain_steps, batch_size=budget.pretrain_batch, streams=streams,
                                       out=str(out / "pretrain" / "a2c"), seed=cfg.seed, tensorboard=False),
                        progress=advance)
+    stages["pretrain a2c"] = time.perf_counter() - t
     conds = tuple(dict.fromkeys((cfg.condition, budget.held_out)))
     agent = {"batch_size": 32, "hidden": 256, "seed_steps": min(125, budget.eval_frames // 16 + 1)}
     runs = {}
@@ -165,9 +175,13 @@ def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars) 
                           size=cfg.size, condition=cfg.condition, eval_conditions=conds, frames=budget.eval_frames,
                           seeds=budget.seeds, seed=cfg.seed, eval_every=max(1, budget.eval_frames // 2),
                           eval_episodes=budget.eval_episodes, out=str(out / "eval" / name), options=agent)
+        t = time.perf_counter()
         with bars(f"eval {name}", budget.eval_frames * budget.seeds, "frames") as advance:
             runs[name] = evaluate(ecfg, progress=advance)
+        stages[f"eval {name}"] = time.perf_counter() - t
+    t = time.perf_counter()
     rep = report([out / "eval" / n for n in runs], out / "report")
+    stages["report"] = time.perf_counter() - t
     trained = (cfg.episodes - len(pre["feature_spread"]["held_out_episodes"])) * cfg.max_steps  # frames pretrained on
     return {"encoder": pre["encoder_path"], "pretrain": pre["out"], "eval_runs": [r["run"] for r in runs.values()],
             "report": rep["table"], "report_figure": rep["figure"], "report_rows": rep["rows"],

@@ -38,4 +38,5 @@ def demo(cfg: DemoConfig, config: ConfigFileOpt = "") -> None:
             out.print(f"[bold yellow]note:[/] {summary['collapse_note']}")
         out.print(f"report:        {summary['report']}")
         out.print(f"curves:        {summary['report_figure']}")
+    out.print("stages:        " + ", ".join(f"{k} {v:.1f} s" for k, v in summary["stages"].items()))
     out.print(f"next:          mmds info {summary['dataset']}")
