@@ -71,6 +71,21 @@ def publish_folder(partial: Path, final: Path) -> None:
     fsync_dir(final.parent)
 
 
+def free_bytes(path: Path) -> int:
+    """Bytes free on the disk that holds ``path`` (its nearest existing parent: ``path`` may not exist yet)."""
+    import shutil
+
+    probe = Path(path)
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    return shutil.disk_usage(probe).free
+
+
+def human_bytes(n: int) -> str:
+    """``n`` bytes as ``1.5 GiB`` / ``12.0 MiB`` for messages."""
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
 def own_dir(root: Path, *parts: str) -> Path:
     """``root/parts...``, a folder mmds writes or deletes in: refused in one line when any part of it below
     ``root`` is a symbolic link or resolves outside ``root`` (a dataset from a tarball or a shared disk can

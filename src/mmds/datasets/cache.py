@@ -38,8 +38,8 @@ from mmds.datasets.cache_video import VIDEO_SLACK, decode_video_feature  # noqa:
 from mmds.datasets.cache_video import safe_name as _safe
 from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.datasets.writelock import shared_build
-from mmds.errors import MmdsError
-from mmds.fsio import own_dir
+from mmds.errors import MmdsError, MmdsRuntimeError
+from mmds.fsio import free_bytes, human_bytes, own_dir
 from mmds.sensors.events import EVENT_DTYPE
 
 CACHE_FORMAT = "mmds-cache/1"
@@ -276,13 +276,10 @@ def _check_free_space(root: Path, info: dict, data, n: int, where: Path) -> None
         need += sum(rec.get("events", {}).values()) * EVENT_DTYPE.itemsize
     cams = {c for rec in (mm or {}).get("episodes", []) for c in rec.get("event_cameras", [])}
     need += len(cams) * (n + 1) * 8
-    free = shutil.disk_usage(where).free
-    if need > free:
-        def size(b: int) -> str:
-            return f"{b / 2**30:.1f} GiB" if b >= 1 << 30 else f"{b / 2**20:.1f} MiB"
-
-        raise MmdsError(f"the decoded cache of {root} needs {size(need)}, {where.parent} has {size(free)} free: "
-                        "free disk space (or train from a copy on a larger disk)")
+    free = free_bytes(where)
+    if need > free:  # the disk's state, not a usage mistake: exit 1
+        raise MmdsRuntimeError(f"the decoded cache of {root} needs {human_bytes(need)}, {where.parent} has "
+                               f"{human_bytes(free)} free: free disk space (or train from a copy on a larger disk)")
 
 
 def _read_table(pq, root: Path, pattern: str):

@@ -15,10 +15,10 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 from pathlib import Path
 
 from mmds.errors import MmdsRuntimeError
+from mmds.fsio import free_bytes, human_bytes
 
 LOCAL_CHUNK = 4 << 20  # bytes per read from a folder store (4 MiB)
 REMOTE_CHUNK = 8 << 20  # bytes per ranged GET from an object store (8 MiB)
@@ -70,14 +70,7 @@ def _local(call, arg, dest: Path) -> None:
 
 def check_free_space(folder: Path, need: int, dst: Path) -> None:
     """Raise when ``need`` bytes do not fit on the disk of ``folder`` (its nearest existing parent)."""
-    probe = Path(folder)
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    free = shutil.disk_usage(probe).free
+    free = free_bytes(folder)
     if need > free:
-        raise MmdsRuntimeError(f"cannot pull into {dst}: the dataset needs {_size(need)} more and its disk has "
-                               f"{_size(free)} free: free some space or pull into a folder on a larger disk")
-
-
-def _size(n: int) -> str:
-    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+        raise MmdsRuntimeError(f"cannot pull into {dst}: the dataset needs {human_bytes(need)} more and its disk has "
+                               f"{human_bytes(free)} free: free some space or pull into a folder on a larger disk")

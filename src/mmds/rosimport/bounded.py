@@ -28,7 +28,6 @@ inode) so the import's three openings check it once.
 from __future__ import annotations
 
 import contextlib
-import shutil
 import stat
 import tempfile
 from pathlib import Path, PurePath
@@ -46,6 +45,7 @@ from mmds.datasets.bounded_io import (
     zstd,
 )
 from mmds.errors import MmdsRuntimeError
+from mmds.fsio import free_bytes
 from mmds.rosimport.bounded_ros1 import MAX_MAGIC_LINE, ROS1_MAGIC, ROS1_MAGIC_RE, check_ros1, ros1_start
 
 __all__ = ["MAX_MAGIC_LINE", "ROS1_MAGIC", "ROS1_MAGIC_RE", "check_ros1", "preflight"]
@@ -161,7 +161,7 @@ def _check_ros2(folder: Path) -> None:
     if mode == "file":
         need = sum(_once("file:" + storage, f, lambda f: _inflate_file(f, storage)) for f in files)
         tmp = tempfile.gettempdir()
-        free = shutil.disk_usage(tmp).free
+        free = free_bytes(Path(tmp))
         if need > free:
             raise refuse(folder, f"its files inflate to {need:,} bytes in $TMPDIR ({tmp}), {free:,} free",
                          "set TMPDIR to a folder with room, or decompress the bag first (`ros2 bag convert`)")
