@@ -60,7 +60,9 @@ def test_demo_records_every_stream(tmp_path):
     item = ds[7]
     assert item["observation.images.lookatcart"].shape == (3, 64, 64)
     assert item["observation.images.fixed_depth"].shape == (1, 64, 64)
-    assert enc["arch"] == "sagan" and enc["kwargs"]["input_norm"]  # A2C's encoder with Table 1's Normalize
+    assert enc["arch"] == "conv4" and enc["kwargs"]["input_norm"]  # the demo's encoder with A2C Table 1's Normalize
+    seeds = json.loads((out / "eval" / "scratch" / "config.json").read_text())["config"]
+    assert seeds["parallel"] == 1 and seeds["size"] == 64  # one seed: no second process
     assert sorted(p.name for p in (out / "dataset" / "mcap").iterdir()) == ["episode-000000.mcap",
                                                                           "episode-000001.mcap"]
     assert (out / "dataset" / "events" / "lookatcart" / "episode-000001.parquet").is_file()

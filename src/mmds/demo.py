@@ -26,6 +26,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
+from mmds import perf
 from mmds.config import check_fields, opt
 from mmds.errors import MmdsError
 from mmds.fsio import write_json_atomic
@@ -41,11 +42,12 @@ class PipelineBudget:
     train: bool = True
     pretrain_steps: int = 200
     pretrain_batch: int = 32
-    encoder: str = "auto"  # a2c's paper encoder (sagan, needs >= 64x64 images); conv4 for smaller ones
+    encoder: str = "conv4"  # "auto" / "sagan": a2c's paper encoder (A2C Table 2; needs >= 64x64 images)
     eval_frames: int = 2000
     seeds: int = 2
     eval_episodes: int = 2
     held_out: str = "midnight"
+    parallel: int = 0  # evaluation seeds run in this many processes; 0: one per CPU, at most ``seeds``
 
 
 @dataclass
@@ -59,7 +61,8 @@ class DemoConfig:
     modalities: tuple[str, ...] = opt(("rgb", "depth", "segmentation", "events", "state"),
                                       "Comma-separated: rgb,depth,segmentation,events,state.", kind=CSV)
     cameras: tuple[str, ...] = opt(("fixed",), "Comma-separated camera names or ids.", kind=CSV)
-    size: int | tuple[int, int] = opt(84, "Image size: N or WxH pixels.", kind=SIZE)
+    size: int | tuple[int, int] = opt(64, "Image size: N or WxH pixels (--encoder sagan needs 64 or more).",
+                                      kind=SIZE)
     episodes: int = opt(4, "Episodes to record (the last is held out of pretraining).", bounds=(1, 1000))
     max_steps: int = opt(50, "Recorded frames per episode.", bounds=(1, 100_000))
     condition: str = opt("normal", "normal, midnight, dazzling, noisy, occlusion (or a+b).")
@@ -67,10 +70,13 @@ class DemoConfig:
     profile: str = opt("fast", "Visual profile: fast or standard.")
     events: str = opt("carla-default", "Event-simulator preset.")
     pretrain_steps: int = opt(200, "a2c pretraining steps.", bounds=(1, None))
-    encoder: str = opt("auto", "a2c's encoder: auto (sagan, A2C Table 2; needs --size 64 or more) or conv4.")
+    encoder: str = opt("conv4", "a2c's encoder: conv4 (about 2.5 min on 2 cores) or sagan / auto (A2C Table 2's "
+                                "self-attention encoder, about 4.5 min).")
     eval_frames: int = opt(2000, "SAC frames per seed and encoder.", kind=FRAMES, bounds=(1, None))
     seeds: int = opt(2, "Evaluation seeds.", bounds=(1, 100))
     eval_episodes: int = opt(2, "Episodes per evaluation.", bounds=(1, 1000))
+    parallel: int = opt(0, "Evaluation seeds run in this many processes (0: one per CPU, at most --seeds).",
+                        bounds=(0, 100))
     record_only: bool = opt(False, "Only collect and view (no training).")
 
     def check(self) -> DemoConfig:
@@ -86,7 +92,7 @@ class DemoConfig:
     def budget(self) -> PipelineBudget:
         return PipelineBudget(train=not self.record_only, pretrain_steps=self.pretrain_steps,
                               eval_frames=self.eval_frames, seeds=self.seeds, eval_episodes=self.eval_episodes,
-                              encoder=self.encoder)
+                              encoder=self.encoder, parallel=self.parallel)
 
 
 def _no_bar(label: str, total: int, unit: str):
@@ -174,7 +180,8 @@ def _train(cfg, out: Path, budget: PipelineBudget, image_mods: list[str], bars, 
         ecfg = EvalConfig(encoder=encoder, mode=mode, env=cfg.env, modalities=tuple(image_mods), cameras=(cam,),
                           size=cfg.size, condition=cfg.condition, eval_conditions=conds, frames=budget.eval_frames,
                           seeds=budget.seeds, seed=cfg.seed, eval_every=max(1, budget.eval_frames // 2),
-                          eval_episodes=budget.eval_episodes, out=str(out / "eval" / name), options=agent)
+                          eval_episodes=budget.eval_episodes, out=str(out / "eval" / name), options=agent,
+                          parallel=budget.parallel or min(budget.seeds, perf.available_cpus()))
         t = time.perf_counter()
         with bars(f"eval {name}", budget.eval_frames * budget.seeds, "frames") as advance:
             runs[name] = evaluate(ecfg, progress=advance)

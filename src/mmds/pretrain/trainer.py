@@ -202,6 +202,8 @@ def _setup(run: _Run, data: _Data) -> tuple[_State, Any, list[str]]:
         raise MmdsError(f"--batch-size {method.batch_size} does not split over {dist.world} processes")
     loader.cfg.batch_size = method.batch_size // dist.world  # per process; the global batch is batch_size
     dist.broadcast_parameters(method)
+    if getattr(method.export_encoder(), "channels_last", True):  # conv trunks: 1.17x a step on CPU (measured,
+        method.to(memory_format=torch.channels_last)             # sagan a2c); GoT's patch embedding says False
     loader.set_kind(method.batch_kind)
     params = method.trainable()
     opt = torch.optim.Adam(params, lr=method.lr) if params else None
