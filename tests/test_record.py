@@ -187,6 +187,53 @@ def test_info_validate_and_view(dataset):
     assert Path(out["contact_sheet"]).read_bytes()[:4] == b"\x89PNG"
 
 
+def test_view_reads_what_lerobot_dataset_gives_without_torch(dataset):
+    """view reads through pyarrow + PyAV (no torch import): the same RGB, metric depth and segmentation as
+    LeRobotDataset's items, frame for frame, also for an episode that starts inside a shared video file."""
+    from mmds.datasets.features import unflatten
+    from mmds.datasets.lerobot_io import open_dataset
+    from mmds.datasets.view import episode_frames
+
+    _, root, _ = dataset
+    for episode in (0, 1):
+        frames, streams, _ = episode_frames(root, episode)
+        ds = open_dataset(root, episodes=[episode])
+        assert len(frames) == len(ds) == 6
+        for i, obs in enumerate(frames):
+            item = ds[i]
+            for s in streams:
+                if s.modality == "rgb":
+                    want = (item[s.feature_key].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+                    np.testing.assert_array_equal(obs[s.key], want)
+                elif s.modality == "depth":
+                    np.testing.assert_allclose(obs[s.key], item[s.feature_key].numpy().squeeze(0), rtol=1e-6)
+                elif s.modality == "segmentation":
+                    np.testing.assert_array_equal(obs[s.key], unflatten(item[s.feature_key].numpy(),
+                                                                        ds.meta.features[s.feature_key]))
+        assert {s.modality for s in streams} >= {"rgb", "depth", "segmentation"}
+    code = ("import sys; from mmds.datasets.view import view; from mmds.datasets.validate import validate; "
+            f"view({str(root)!r}, episode=1, out={str(root.parent / 'views-notorch')!r}); "
+            f"assert validate({str(root)!r}).ok; print(sorted(m for m in ('torch', 'lerobot') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stderr[-2000:]
+
+
+def test_torch_free_readers_keep_lerobot_constants():
+    from lerobot.datasets import depth_utils
+
+    from mmds.datasets import cache_video, lerobot_read
+
+    assert lerobot_read.DEPTH_QMAX == depth_utils.DEPTH_QMAX
+    assert cache_video.LEROBOT_DEPTH_DEFAULTS == {
+        "depth_min": depth_utils.DEFAULT_DEPTH_MIN, "depth_max": depth_utils.DEFAULT_DEPTH_MAX,
+        "shift": depth_utils.DEFAULT_DEPTH_SHIFT, "use_log": depth_utils.DEFAULT_DEPTH_USE_LOG}
+    codes = np.arange(0, 4096, 7, dtype=np.uint16).reshape(1, 1, -1)
+    for p in ({"depth_min": 0.0, "depth_max": 8.5, "shift": 0.0, "use_log": False},
+              {"depth_min": 0.01, "depth_max": 10.0, "shift": 3.5, "use_log": True}):
+        want = depth_utils.dequantize_depth(codes, output_unit="m", output_tensor=False, **p)
+        np.testing.assert_allclose(lerobot_read.depth_metres(codes[:, 0], p), want[:, 0], rtol=1e-6)
+
+
 def test_validate_finds_damage_and_repair_keeps_the_valid_prefix(dataset, tmp_path):
     _, src, _ = dataset
     root = tmp_path / "ds"

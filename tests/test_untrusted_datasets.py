@@ -121,7 +121,7 @@ def test_an_episode_past_the_lerobot_end_is_reported(ds, tmp_path, capsys):
     _refused(capsys, root, "lists 3 episodes", ("cache",))
     _refused(capsys, root, "LeRobot has 2 episodes", ("validate",))
     code, err, _ = _cli(capsys, "view", root, "--episode", "2")
-    assert code == 1 and err.startswith("error: ") and "does not load through LeRobotDataset" in err, err
+    assert code == 1 and err.startswith("error: ") and "episode 2 has 0 LeRobot frames" in err, err
 
 
 def test_mmds_json_is_strict_json_with_non_finite_values_as_null(ds):
@@ -241,7 +241,7 @@ def test_a_garbage_mp4_is_reported(ds, tmp_path, capsys):
     (root / VID).write_bytes(np.random.default_rng(0).bytes(4000))
     _refused(capsys, root, "not a readable video", ("cache",))
     _refused(capsys, root, "is unreadable", ("validate",))
-    _refused(capsys, root, "does not load through LeRobotDataset", ("view",))
+    _refused(capsys, root, "not a readable video", ("view",))
 
 
 # ---- the event sidecar --------------------------------------------------------------------------

@@ -36,6 +36,7 @@ import numpy as np
 from mmds.datasets import untrusted as U
 from mmds.datasets.cache_video import VIDEO_SLACK, decode_video_feature  # noqa: F401 - VIDEO_SLACK: validate's
 from mmds.datasets.cache_video import safe_name as _safe
+from mmds.datasets.lerobot_read import column, episode_rows, numeric, read_table
 from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.datasets.writelock import shared_build
 from mmds.errors import MmdsError, MmdsRuntimeError
@@ -211,8 +212,6 @@ def _check_cache_meta(meta: object, where: Path) -> dict:
 
 def build_cache(root: str | Path, progress=None) -> Path:
     """Decode the dataset at ``root`` into a new cache folder; returns it."""
-    import pyarrow.parquet as pq
-
     root = Path(root)
     info = U.read_info(root)  # templates inside the dataset, bounded shapes, finite depth ranges
     fp, local = _identity(root)
@@ -220,20 +219,20 @@ def build_cache(root: str | Path, progress=None) -> Path:
     tmp = cache_dir(root) / f"{fp}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"  # unique per process
     tmp.mkdir(parents=True)
     try:
-        data = _read_table(pq, root, "data/*/*.parquet")
-        episodes = _read_table(pq, root, "meta/episodes/*/*.parquet")
+        data = read_table(root, "data/*/*.parquet")
+        episodes = read_table(root, "meta/episodes/*/*.parquet")
         n = data.num_rows
         _check_free_space(root, info, data, n, tmp)
-        order = np.argsort(_column(data, "index", root / "data").to_numpy(), kind="stable")
+        order = np.argsort(column(data, "index", root / "data").to_numpy(), kind="stable")
         columns, images = [], {}
         for key, ft in info["features"].items():
             if ft["dtype"] in ("video", "image", "string"):
                 continue
-            col = _column(data, key, root / "data").combine_chunks()
-            arr = _numeric(col)[order]
+            col = column(data, key, root / "data").combine_chunks()
+            arr = numeric(col)[order]
             np.save(tmp / f"{_safe(key)}.npy", arr)
             columns.append(key)
-        ep_rows = _episode_rows(episodes, n, root / "meta" / "episodes")
+        ep_rows = episode_rows(episodes, n, root / "meta" / "episodes")
         bounds = [[e["dataset_from_index"], e["dataset_to_index"]] for e in ep_rows]
         for key, ft in info["features"].items():
             if ft["dtype"] != "video":
@@ -280,55 +279,6 @@ def _check_free_space(root: Path, info: dict, data, n: int, where: Path) -> None
     if need > free:  # the disk's state, not a usage mistake: exit 1
         raise MmdsRuntimeError(f"the decoded cache of {root} needs {human_bytes(need)}, {where.parent} has "
                                f"{human_bytes(free)} free: free disk space (or train from a copy on a larger disk)")
-
-
-def _read_table(pq, root: Path, pattern: str):
-    """The parquet files ``root/pattern`` (each resolved inside the dataset) as one table."""
-    import pyarrow as pa
-
-    paths = [U.inside(root, str(p.relative_to(root)), root, "a parquet file") for p in sorted(root.glob(pattern))]
-    if not paths:
-        raise MmdsError("the dataset has no data files: is it empty or still being written?")
-    try:
-        return pa.concat_tables([pq.read_table(p) for p in paths])
-    except (OSError, pa.ArrowException) as exc:
-        raise U.damaged(root / pattern, f"not readable parquet files of one schema ({type(exc).__name__})") from None
-
-
-def _column(table, name: str, where: Path):
-    if name not in table.column_names:
-        raise U.damaged(where, f"no column {name!r}, which meta/info.json declares")
-    return table.column(name)
-
-
-def _episode_rows(episodes, n: int, where: Path) -> list[dict]:
-    """LeRobot's episode rows, sorted, each checked: indices 0..E-1, rows ``[from, to)`` tiling ``0..n``,
-    ``length = to - from``."""
-    need = ("episode_index", "dataset_from_index", "dataset_to_index", "length")
-    missing = [k for k in need if k not in episodes.column_names]
-    if missing:
-        raise U.damaged(where, f"no column {missing[0]!r}")
-    rows = sorted(episodes.to_pylist(), key=lambda e: e["episode_index"] if U.is_int(e["episode_index"]) else -1)
-    at = 0
-    for i, e in enumerate(rows):
-        if not all(U.is_int(e[k]) for k in need) or e["episode_index"] != i or e["dataset_from_index"] != at \
-                or not at < e["dataset_to_index"] <= n or e["length"] != e["dataset_to_index"] - at:
-            raise U.damaged(where, f"episode row {i} ({', '.join(f'{k} {str(e[k])[:12]}' for k in need)}) does not "
-                                   f"follow the rows before it within the {n} data rows")
-        at = e["dataset_to_index"]
-    if at != n:
-        raise U.damaged(where, f"episodes cover {at} of the {n} data rows")
-    return rows
-
-
-def _numeric(col) -> np.ndarray:
-    """An Arrow column (scalars or fixed-size lists) -> (N, D) or (N,) numpy array."""
-    import pyarrow as pa
-
-    if pa.types.is_fixed_size_list(col.type) or pa.types.is_list(col.type):
-        flat = col.flatten().to_numpy(zero_copy_only=False)
-        return flat.reshape(len(col), -1)
-    return col.to_numpy(zero_copy_only=False)
 
 
 def _cache_events(root: Path, episodes: list[dict], n: int, out: Path) -> dict:

@@ -60,25 +60,57 @@ def decode_video_feature(root: Path, info: dict, key: str, ft: dict, episodes: l
     arr.flush()
     entry: dict = {"shape": list(arr.shape[1:]), "dtype": str(np.dtype(dtype))}
     if is_depth:
-        entry["depth"] = {k: vinfo.get(f"video.{k}", vinfo.get(k)) for k in ("depth_min", "depth_max", "shift",
-                                                                           "use_log")}
-        if entry["depth"]["depth_max"] is None:
-            entry["depth"] = _depth_params_from_info(vinfo)
+        entry["depth"] = depth_params(vinfo)
     return entry
 
 
+def depth_params(vinfo: dict) -> dict:
+    """A depth video's quantisation (metres, log or linear codes) from its feature ``info``; lerobot's
+    defaults where the dataset names none (as lerobot reads it)."""
+    p = {k: vinfo.get(f"video.{k}", vinfo.get(k)) for k in ("depth_min", "depth_max", "shift", "use_log")}
+    return p if p["depth_max"] is not None else _depth_params_from_info(vinfo)
+
+
+#: frames decoded from the key frame before an episode's first one when seeking to it (lerobot's
+#: encoders put a key frame every 2 frames; other encoders' groups of pictures are rarely longer than 600)
+MAX_PREROLL = 1024
+
+
+def decode_episode(root: Path, info: dict, key: str, ft: dict, episode: dict, times: np.ndarray) -> np.ndarray:
+    """Video feature ``key``'s frames at ``from_timestamp + times`` (s) of LeRobot episode row ``episode``:
+    RGB ``uint8 (T, 3, H, W)``, depth codes ``uint16 (T, 1, H, W)``. Seeks to the key frame before the
+    episode and stops after its last frame; every frame's size is checked before it is converted."""
+    h, w, c = ft["shape"]
+    is_depth = bool((ft.get("info") or {}).get("is_depth_map"))
+    path = U.video_file(root, info, key, episode.get(f"videos/{key}/chunk_index"),
+                        episode.get(f"videos/{key}/file_index"), root / "meta" / "episodes")
+    t0 = episode.get(f"videos/{key}/from_timestamp")
+    if not U.is_number(t0) or t0 < 0 or not np.isfinite(times).all():
+        raise U.damaged(root / "meta" / "episodes", f"episode {episode['episode_index']}: "
+                        f"videos/{key}/from_timestamp {str(t0)[:20]} or its frames' timestamps are not times")
+    want = t0 + times
+    if np.any(np.diff(want) <= 0):
+        raise U.damaged(root / "data", f"episode {episode['episode_index']}: timestamps do not increase")
+    arr = np.empty((len(want), 1 if is_depth else 3, h, w), np.uint16 if is_depth else np.uint8)
+    _stream_frames(path, want, np.arange(len(want)), arr, (h, w), is_depth, info["fps"], [episode], seek=True)
+    return arr
+
+
 def _stream_frames(path: Path, want: np.ndarray, rows: np.ndarray, arr: np.ndarray, size: tuple[int, int],
-                   is_depth: bool, fps: float, eps: list[dict]) -> None:
+                   is_depth: bool, fps: float, eps: list[dict], seek: bool = False) -> None:
     """Decode ``path`` frame by frame into ``arr[rows[k]]``: wanted time ``want[k]`` (s, sorted) takes the
-    first frame at or after ``want[k] - 0.5 / fps``, which must lie within half a frame of it."""
+    first frame at or after ``want[k] - 0.5 / fps``, which must lie within half a frame of it. ``seek``:
+    start at the key frame before ``want[0]`` and stop after the last wanted frame (one episode of a file)."""
     import av
 
-    tol, k, decoded, limit = 0.5 / fps, 0, 0, len(want) + VIDEO_SLACK
+    tol, k, decoded, limit = 0.5 / fps, 0, 0, len(want) + VIDEO_SLACK + (MAX_PREROLL if seek else 0)
     uncovered = MmdsError(f"{path}: video frames do not cover episodes {[e['episode_index'] for e in eps][:8]} "
                           "(the dataset is damaged: run `mmds validate`)")
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
+            if seek and want[0] > tol and stream.time_base:
+                container.seek(int((want[0] - tol) / stream.time_base), stream=stream, backward=True)
             for frame in container.decode(stream):
                 decoded += 1
                 if decoded > limit:
@@ -99,14 +131,18 @@ def _stream_frames(path: Path, want: np.ndarray, rows: np.ndarray, arr: np.ndarr
                 img = frame.to_ndarray(format="gray12le") if is_depth else frame.to_ndarray(format="rgb24")
                 arr[rows[k:take]] = img[None] if is_depth else img.transpose(2, 0, 1)
                 k = take
+                if seek and k == len(want):
+                    break
     except (av.FFmpegError, IndexError) as exc:  # not a video, truncated, no video stream
         raise U.damaged(path, f"not a readable video ({type(exc).__name__}: {str(exc)[:80]})") from None
     if k < len(want):
         raise uncovered
 
 
-def _depth_params_from_info(vinfo: dict) -> dict:
-    from lerobot.datasets.depth_utils import DEFAULT_DEPTH_MAX, DEFAULT_DEPTH_MIN, DEFAULT_DEPTH_SHIFT
+#: lerobot.datasets.depth_utils' defaults (DEFAULT_DEPTH_MIN, _MAX, _SHIFT, _USE_LOG), for depth videos whose
+#: feature names no quantisation; kept here so that reading needs no torch (a test checks they agree)
+LEROBOT_DEPTH_DEFAULTS = {"depth_min": 0.01, "depth_max": 10.0, "shift": 3.5, "use_log": True}
 
-    return {"depth_min": DEFAULT_DEPTH_MIN, "depth_max": DEFAULT_DEPTH_MAX, "shift": DEFAULT_DEPTH_SHIFT,
-            "use_log": True}
+
+def _depth_params_from_info(vinfo: dict) -> dict:
+    return dict(LEROBOT_DEPTH_DEFAULTS)

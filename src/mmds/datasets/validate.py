@@ -23,7 +23,8 @@ import numpy as np
 from mmds import fsio
 from mmds.datasets import layout, lerobot_io
 from mmds.datasets import untrusted as U
-from mmds.datasets.cache import VIDEO_SLACK
+from mmds.datasets.cache_video import VIDEO_SLACK
+from mmds.datasets.lerobot_read import Tables, read_table
 from mmds.datasets.meta import DATASET_FORMAT
 from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.datasets.writelock import dataset_writer
@@ -104,64 +105,70 @@ def validate(root: str | Path) -> Report:
 
 
 def _check_lerobot(root: Path, meta: dict, info: dict, rep: Report) -> None:
+    """The LeRobot part as LeRobotDataset reads it (its tables, tasks and videos), through pyarrow and PyAV
+    (:mod:`mmds.datasets.lerobot_read`: no torch to import)."""
     try:
-        ds = lerobot_io.open_dataset(root)
-    except Exception as exc:  # any failure to open is a finding, not a crash
-        rep.bad(None, f"LeRobot dataset does not load: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
+        tables = Tables(root)
+        read_table(root, "meta/tasks.parquet")
+        stats = root / "meta" / "stats.json"
+        if stats.exists():  # LeRobotDataset loads it too (lerobot's json writes NaN for an undefined statistic)
+            try:
+                json.loads(U.read_capped(stats, U.MAX_INFO_JSON, root))
+            except (ValueError, RecursionError):
+                raise U.damaged(stats, "not readable JSON") from None
+    except MmdsError as exc:
+        rep.bad(None, f"LeRobot dataset does not read: {exc}")
         return
-    try:  # what lerobot read is the dataset's too: a value it left unchecked is a finding, not a crash
-        _check_lerobot_content(root, meta, info, rep, ds)
+    try:  # a value the checks above leave unchecked is a finding, not a crash
+        _check_lerobot_content(meta, tables, rep)
     except Exception as exc:  # noqa: BLE001
         rep.bad(None, f"LeRobot dataset does not read: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
 
 
-def _check_lerobot_content(root: Path, meta: dict, info: dict, rep: Report, ds) -> None:
-    episodes = meta["episodes"]
+def _check_lerobot_content(meta: dict, tables: Tables, rep: Report) -> None:
+    episodes, features = meta["episodes"], tables.features
     want = set(meta.get("features", []))
-    have = set(ds.meta.features) - {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+    have = set(features) - {"timestamp", "frame_index", "episode_index", "index", "task_index"}
     if want and want != have:
         rep.bad(None, f"LeRobot features {sorted(have ^ want)} differ from meta/mmds.json")
-    if ds.meta.total_episodes != len(episodes):
-        rep.bad(min(ds.meta.total_episodes, len(episodes)),
-                f"LeRobot has {ds.meta.total_episodes} episodes, meta/mmds.json lists {len(episodes)}")
-    lengths = list(ds.meta.episodes["length"])
-    cols = ds.hf_dataset.with_format("numpy")
-    ep_col, fi_col = np.asarray(cols["episode_index"]), np.asarray(cols["frame_index"])
-    t_col = np.asarray(cols["t_ns"]).reshape(-1) if "t_ns" in ds.meta.features else None
-    floats = [k for k, ft in ds.meta.features.items() if ft["dtype"] in ("float32", "float64")]
-    for e in episodes[: ds.meta.total_episodes]:
+    total = len(tables.episodes)
+    if total != len(episodes):
+        rep.bad(min(total, len(episodes)), f"LeRobot has {total} episodes, meta/mmds.json lists {len(episodes)}")
+    floats = [k for k, ft in features.items() if ft["dtype"] in ("float32", "float64")]
+    for e in episodes[:total]:
         i = e["episode_index"]
-        if lengths[i] != e["frames"]:
-            rep.bad(i, f"{lengths[i]} LeRobot frames, {e['frames']} recorded")
+        length = tables.episodes[i]["length"]
+        if length != e["frames"]:
+            rep.bad(i, f"{length} LeRobot frames, {e['frames']} recorded")
             continue
-        rows = np.flatnonzero(ep_col == i)
-        if len(rows) != e["frames"] or not np.array_equal(fi_col[rows], np.arange(e["frames"])):
+        if not np.array_equal(tables.values("episode_index", i).reshape(-1), np.full(length, i)) or \
+                not np.array_equal(tables.values("frame_index", i).reshape(-1), np.arange(length)):
             rep.bad(i, "frame indices are not 0..n-1 in order")
             continue
-        if t_col is not None:
-            t = t_col[rows]
+        if "t_ns" in features:
+            t = tables.values("t_ns", i).reshape(-1)
             if np.any(np.diff(t) <= 0) or t[0] != e["t_ns_first"] or t[-1] != e["t_ns_last"]:
                 rep.bad(i, "t_ns timestamps are not strictly increasing from the recorded first to last")
         for k in floats:
-            if not np.isfinite(np.asarray(cols[int(rows[0]):int(rows[-1]) + 1][k], dtype=np.float64)).all():
+            if not np.isfinite(np.asarray(tables.values(k, i), dtype=np.float64)).all():
                 rep.bad(i, f"{k} has NaN or inf")
-    _check_videos(root, ds, info, rep)
+    _check_videos(tables, rep)
 
 
-def _check_videos(root: Path, ds, info: dict, rep: Report) -> None:
+def _check_videos(tables: Tables, rep: Report) -> None:
     import av
 
-    eps = ds.meta.episodes
-    for key in ds.meta.video_keys:
+    root, info = tables.root, tables.info
+    for key in tables.video_keys:
         need: dict[Path, int] = {}
-        for i in range(ds.meta.total_episodes):
+        for i, e in enumerate(tables.episodes):
             try:
-                path = U.video_file(root, info, key, eps[f"videos/{key}/chunk_index"][i],
-                                    eps[f"videos/{key}/file_index"][i], root / "meta" / "episodes")
-            except (MmdsError, KeyError) as exc:
+                path = U.video_file(root, info, key, e.get(f"videos/{key}/chunk_index"),
+                                    e.get(f"videos/{key}/file_index"), root / "meta" / "episodes")
+            except MmdsError as exc:
                 rep.bad(i, f"video of {key}: {exc}")
                 continue
-            need[path] = need.get(path, 0) + int(eps["length"][i])
+            need[path] = need.get(path, 0) + int(e["length"])
         h, w = info["features"][key]["shape"][:2]
         for path, n in need.items():
             if not path.is_file():

@@ -1,7 +1,8 @@
 """``mmds view``: a contact sheet (PNG) and a video (MP4) of every modality of one episode.
 
-Reads the dataset through plain ``LeRobotDataset`` (decoded video, depth in metres) and the
-event sidecar (event frames rebuilt from raw events), so it shows what a user of the dataset gets.
+Reads the LeRobot part as ``LeRobotDataset`` gives it (decoded video, depth in metres; through pyarrow
+and PyAV, :mod:`mmds.datasets.lerobot_read`, so that it needs no torch: tested equal frame for frame) and
+the event sidecar (event frames rebuilt from raw events), so it shows what a user of the dataset gets.
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mmds.datasets import layout, lerobot_io
+from mmds.datasets import layout
 from mmds.datasets import untrusted as U
 from mmds.datasets.features import unflatten
+from mmds.datasets.lerobot_read import Tables, depth_metres, depth_params
 from mmds.datasets.sidecar import read_events, sidecar_path
 from mmds.errors import MmdsError, MmdsRuntimeError
 from mmds.fsio import fsync_dir, own_dir
@@ -43,39 +45,43 @@ def episode_frames(root: Path, episode: int) -> tuple[list[dict], list[StreamSpe
         if s.modality == "events" and s.camera in rec.get("event_cameras", []):
             events[s.camera] = read_events(sidecar_path(root, s.camera, episode), frames=rec["frames"],
                                            count=rec.get("events", {}).get(s.camera), sensor=tuple(s.shape[-2:]))
-    frames, times = [], []
-    try:  # lerobot decodes files from anywhere: any failure is the dataset's
-        ds = lerobot_io.open_dataset(root, episodes=[episode])
-        for key in ds.meta.video_keys:  # a linked file may still lead out of the dataset
-            U.inside(root, str(ds.meta.get_video_file_path(episode, key)), root / "meta" / "info.json", "video_path")
-        items = [ds[i] for i in range(len(ds))]
-    except (MmdsError, KeyboardInterrupt):
-        raise
-    except Exception as exc:  # noqa: BLE001 - a damaged dataset, not a bug of mmds
-        raise MmdsRuntimeError(f"{root}: episode {episode} does not load through LeRobotDataset ({type(exc).__name__}: "
-                               f"{str(exc).splitlines()[0][:120] if str(exc) else ''}): run `mmds validate {root}`") \
-            from None
-    if len(items) != rec["frames"]:
-        raise MmdsRuntimeError(f"{root}: episode {episode} has {len(items)} LeRobot frames, meta/mmds.json records "
+    tables = Tables(root)  # every table, row and file checked (MmdsError in one line)
+    if not 0 <= episode < len(tables.episodes) or tables.episodes[episode]["length"] != rec["frames"]:
+        have = tables.episodes[episode]["length"] if episode < len(tables.episodes) else 0
+        raise MmdsRuntimeError(f"{root}: episode {episode} has {have} LeRobot frames, meta/mmds.json records "
                                f"{rec['frames']}: run `mmds validate {root}`")
-    for i, item in enumerate(items):
+    cols: dict[str, np.ndarray] = {}
+    for s in streams:
+        key = s.feature_key
+        if s.modality == "events":
+            continue
+        if key not in tables.features:
+            raise MmdsRuntimeError(f"{root}: stream {key} of meta/mmds.json is not in the LeRobot dataset: run "
+                                   f"`mmds validate {root}`")
+        ft = tables.features[key]
+        if s.modality not in ("rgb", "depth", "segmentation"):  # low-dim streams are not drawn
+            continue
+        if ft["dtype"] == "video":
+            x = tables.frames(key, episode)
+            cols[key] = depth_metres(x[:, 0], depth_params(ft)) if s.modality == "depth" else x.transpose(0, 2, 3, 1)
+        else:
+            cols[key] = tables.values(key, episode)
+    stamps = tables.values("t_ns", episode).reshape(-1) * 1e-9 if "t_ns" in tables.features \
+        else tables.values("timestamp", episode).reshape(-1)
+    frames, times = [], []
+    for i in range(rec["frames"]):
         obs = {}
         for s in streams:
-            key = s.feature_key
-            if key not in item and s.modality != "events":
-                raise MmdsRuntimeError(f"{root}: stream {key} of meta/mmds.json is not in the LeRobot dataset: run "
-                                       f"`mmds validate {root}`")
-            if s.modality == "rgb":
-                obs[s.key] = (item[key].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-            elif s.modality == "depth":
-                obs[s.key] = item[key].numpy().squeeze(0)
+            if s.modality == "events":
+                if s.camera in events:
+                    ev, fi = events[s.camera]
+                    obs[s.key] = event_frame(ev[fi == i], s.shape[-2], s.shape[-1])
             elif s.modality == "segmentation":
-                obs[s.key] = unflatten(item[key].numpy(), ds.meta.features[key])
-            elif s.modality == "events" and s.camera in events:
-                ev, fi = events[s.camera]
-                obs[s.key] = event_frame(ev[fi == i], s.shape[-2], s.shape[-1])
+                obs[s.key] = unflatten(cols[s.feature_key][i], tables.features[s.feature_key])
+            elif s.modality in ("rgb", "depth"):
+                obs[s.key] = cols[s.feature_key][i]
         frames.append(obs)
-        times.append(float(item["t_ns"].item()) * 1e-9 if "t_ns" in item else float(item["timestamp"]))
+        times.append(float(stamps[i]))
     times = [t - times[0] for t in times]  # seconds since the episode's first frame (bags: epoch times)
     shown = [s if s.modality != "events" else StreamSpec(s.key, "events", (2, *s.shape[-2:]), "float32", s.unit,
                                                          s.normaliser, s.camera) for s in streams]
