@@ -7,7 +7,9 @@
     reflections off for RGB): what is left once the profile is matched;
 (b) mmds: ``env.step`` of :class:`mmds.envs.nav.env.NavEnv` (RGB + depth, one-pass render, collision
     and goal bookkeeping, metrics, the goal stream);
-(c) (b) with every modality (segmentation pass and events too).
+(c) (b) with every modality (segmentation pass and events too);
+(d) the bare one-pass RGB-D render of (b)'s environment alone (its renderer on the current state): the
+    floor of a step. Goal (issue 23): (b)'s step within 1.2x of (d).
 
 Rounds are interleaved and medians reported (these machines are noisy). Goal: (b)/(a) >= 10; (b)/(a')
 shows the part that is the one-pass renderer and bookkeeping alone.
@@ -74,6 +76,18 @@ def mmds_loop(modalities: tuple[str, ...]):
     return step
 
 
+def render_loop():
+    """(d): the one-pass RGB + depth render of an mmds nav environment, nothing else."""
+    env = mmds.make_env("nav:pointgoal", modalities=("rgb", "depth", "state"), size=(H, W), seed=0)
+    env.reset(seed=0)
+    renderer, cam = env._observer.renderer, env.cameras[0].id
+
+    def step():
+        renderer.render(cam, rgb=True, depth=True)
+
+    return step
+
+
 def sps(step, n: int) -> float:
     step()
     t = time.perf_counter()
@@ -90,7 +104,8 @@ def main() -> None:
     args = ap.parse_args()
     loops = {"a_physics_render_x2": baseline_loop(None), "a2_physics_render_x2_fast": baseline_loop("fast"),
              "b_mmds_rgbd": mmds_loop(("rgb", "depth", "state")),
-             "c_mmds_all": mmds_loop(("rgb", "depth", "segmentation", "events", "state"))}
+             "c_mmds_all": mmds_loop(("rgb", "depth", "segmentation", "events", "state")),
+             "d_bare_render": render_loop()}
     samples = {k: [] for k in loops}
     for _ in range(args.rounds):
         for k, f in loops.items():
@@ -103,12 +118,15 @@ def main() -> None:
     print(f"  (a') same, fast profile      : {med['a2_physics_render_x2_fast']:8.1f} steps/s")
     print(f"  (b) mmds env.step RGB-D      : {med['b_mmds_rgbd']:8.1f} steps/s")
     print(f"  (c) mmds, every modality     : {med['c_mmds_all']:8.1f} steps/s")
+    print(f"  (d) bare one-pass render     : {med['d_bare_render']:8.1f} renders/s")
+    floor = med["d_bare_render"] / med["b_mmds_rgbd"]
+    print(f"  (b)'s step / (d)'s render = {floor:.2f}x  (goal <= 1.2x)")
     print(f"  (b)/(a) = {ratio:.2f}  (goal >= 10);  (b)/(a') = "
           f"{med['b_mmds_rgbd'] / med['a2_physics_render_x2_fast']:.2f}")
     if args.out:
         with open(args.out, "w") as fh:
             json.dump({"machine": f"{platform.node()} cpus={os.cpu_count()}", "median_steps_per_s": med,
-                       "samples": samples, "b_over_a": ratio,
+                       "samples": samples, "b_over_a": ratio, "b_step_over_d_render": floor,
                        "b_over_a_fast": med["b_mmds_rgbd"] / med["a2_physics_render_x2_fast"]}, fh, indent=2)
 
 

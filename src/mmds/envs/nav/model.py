@@ -17,6 +17,8 @@ pinhole at 0.38 m, 58 deg vertical field of view (an Intel RealSense D435's).
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 from dm_control import mujoco as dm_mujoco
@@ -103,10 +105,10 @@ class NavPhysics(dm_mujoco.Physics):
     def step(self, nstep: int = 1) -> None:
         v, w = float(self.command[0]), float(self.command[1])
         m, d = self.model.ptr, self.data.ptr
-        qvel = self.data.qvel
-        for _ in range(int(nstep)):
-            yaw = float(self.data.qpos[2])
-            qvel[0], qvel[1], qvel[2] = v * np.cos(yaw), v * np.sin(yaw), w
+        qpos, qvel = self.data.qpos, self.data.qvel
+        for _ in range(int(nstep)):  # math on Python floats: numpy's scalar cos / sin cost more than mj_step here
+            yaw = float(qpos[2])
+            qvel[0], qvel[1], qvel[2] = v * math.cos(yaw), v * math.sin(yaw), w
             mujoco.mj_step(m, d)
 
     def robot_contacts(self) -> int:

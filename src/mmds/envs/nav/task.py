@@ -171,8 +171,11 @@ class PointGoal(base.Task):
 
     # ---- control ----------------------------------------------------------------------------
     def action_spec(self, physics):
-        o = self.opts
-        return specs.BoundedArray((2,), np.float64, [0.0, -o.w_max], [o.v_max, o.w_max], name="v,omega")
+        if getattr(self, "_action_spec", None) is None:  # asked every step: built once (0.08 ms a step)
+            o = self.opts
+            self._action_spec = specs.BoundedArray((2,), np.float64, [0.0, -o.w_max], [o.v_max, o.w_max],
+                                                   name="v,omega")
+        return self._action_spec
 
     def before_step(self, action, physics: NavPhysics) -> None:
         o = self.opts
