@@ -95,6 +95,38 @@ def test_any_suite_task_runs_with_literature_action_repeat(env_id, repeat):
     assert env.fps == pytest.approx(1.0 / (env._dmc.control_timestep() * repeat))
 
 
+@pytest.mark.parametrize("env_id", ["dmc:cartpole-swingup", "dmc:walker-walk", "dmc:cup-catch", "nav:pointgoal"])
+def test_substeps_without_observation_give_the_same_episodes(env_id, monkeypatch):
+    """An action repeat's intermediate substeps skip dm_control's observation (mmds.envs.substep): whole
+    episodes (every observation, reward, end, and the physics state) equal stepping through dm_control's step."""
+    from dm_control.rl import control
+
+    import mmds.envs.dmc as dmc
+
+    def episodes(fast: bool) -> list:
+        if not fast:
+            monkeypatch.setattr(dmc, "step_without_observation", lambda env, a: control.Environment.step(env, a))
+        env = mmds.make_env(env_id, modalities="rgb,state", size=16, seed=3)
+        rng, out = np.random.default_rng(0), []
+        for ep in range(2):
+            env.reset(seed=ep)
+            done, n = False, 0
+            while not done and n < 130:  # cartpole reaches its time limit (125 steps)
+                obs, r, term, trunc, _ = env.step(rng.uniform(env.action_space.low, env.action_space.high))
+                out.append((obs, r, term, trunc, env._dmc.physics.get_state().copy()))
+                done, n = term or trunc, n + 1
+        monkeypatch.undo()
+        return out
+
+    fast, plain = episodes(True), episodes(False)
+    assert len(fast) == len(plain)
+    for (of, rf, tf, uf, pf), (op, rp, tp, up, pp) in zip(fast, plain, strict=True):
+        assert (rf, tf, uf) == (rp, tp, up)
+        np.testing.assert_array_equal(pf, pp)
+        for k in op:
+            np.testing.assert_array_equal(of[k], op[k])
+
+
 def test_size_128_and_rectangular():
     env = mmds.make_env("dmc:cartpole-swingup", modalities="rgb,depth", size=128)
     assert env.reset()[0]["images.fixed"].shape == (128, 128, 3)

@@ -43,6 +43,7 @@ from mmds.envs.streams import (  # noqa: E402
     parse_modalities,
     parse_size,
 )
+from mmds.envs.substep import step_without_observation  # noqa: E402
 from mmds.envs.task import EnvTask, SuiteTask  # noqa: E402
 from mmds.errors import MmdsError, choose  # noqa: E402
 from mmds.sensors.events import EventConfig  # noqa: E402
@@ -212,8 +213,8 @@ class DMCMultiModalEnv(gym.Env):
             raise MmdsError("the episode has ended (terminated or truncated): call reset() before stepping again")
         action = self.env_task.command(action).reshape(self._dmc.action_spec().shape)
         reward, ts = 0.0, None
-        for i in range(self.action_repeat):
-            ts = self._dmc.step(action)
+        for i in range(self.action_repeat):  # observations of all but the repeat's last step are never read
+            ts = self._dmc.step(action) if i == self.action_repeat - 1 else step_without_observation(self._dmc, action)
             reward += float(ts.reward or 0.0)
             if ts.last():
                 break
