@@ -83,6 +83,7 @@ def scene_xml(width: float, depth: float) -> str:
       <geom name="mast" type="box" pos="0.12 0 0.17" size="0.03 0.06 0.08" mass="0.2" rgba=".2 .2 .2 1" contype="2"
             conaffinity="1"/>
       <camera name="head" pos="{ROBOT_RADIUS:g} 0 0.25" xyaxes="0 -1 0 0 0 1" fovy="{CAMERA_FOVY:g}"/>
+      <site name="lidar" pos="0 0 0.3" group="5" rgba="0 0 0 0"/>
     </body>
   </worldbody>
 </mujoco>"""
