@@ -29,7 +29,6 @@ BASELINE = "e385a40"  # main before the lockstep evaluation, folded encoders and
 
 def _run(src: Path, args: list[str], out: Path) -> float:
     env = dict(os.environ, PYTHONPATH=str(src), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
-    env.pop("DISABLE_RENDER_THREAD_OFFLOADING", None)  # set by importing mmds here: each side chooses its own
     t = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "mmds", "eval", *args, "--out", str(out), "--json"], env=env,
                        capture_output=True, text=True, timeout=3600)

@@ -110,28 +110,3 @@ def test_fast_profile_disables_multisampling_and_shadows():
     b, _ = std.reset(seed=0)
     assert not np.array_equal(a["images.fixed"], b["images.fixed"])  # the profiles do look different
 
-
-def test_renders_on_the_calling_thread_with_the_same_frames():
-    """mmds switches off dm_control's render-thread offloading (its documented switch, read at import):
-    GL calls run on the calling thread, and the frames equal those of the offloading executor."""
-    import os
-    import subprocess
-    import sys
-
-    code = ("import os, sys, numpy as np, mmds; env = mmds.make_env('dmc:cartpole-swingup', modalities=('rgb', "
-            "'depth'), size=32, seed=0); o, _ = env.reset(seed=0); o = env.step(np.array([0.5]))[0]; "
-            "from dm_control._render import executor as x; print(x.RenderExecutor.__name__); "
-            "sys.stdout.flush(); os.write(1, o['images.fixed'].tobytes() + o['images.fixed_depth'].tobytes())")
-    runs = {}
-    for value in (None, ""):  # unset: mmds sets it; "" (set, empty): mmds leaves it, and dm_control offloads
-        env = {k: v for k, v in os.environ.items() if k != "DISABLE_RENDER_THREAD_OFFLOADING"} | {"MUJOCO_GL": "egl"}
-        if value is not None:
-            env["DISABLE_RENDER_THREAD_OFFLOADING"] = value
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, env=env)
-        assert r.returncode == 0, r.stderr[-2000:]
-        name, _, pixels = r.stdout.partition(b"\n")
-        runs[name.decode()] = pixels
-    assert set(runs) == {"PassthroughRenderExecutor", "NativeMutexOffloadingRenderExecutor"} or \
-        set(runs) == {"PassthroughRenderExecutor", "OffloadingRenderExecutor"}, set(runs)
-    a, b = runs.values()
-    assert len(a) == 32 * 32 * 3 + 32 * 32 * 4 and a == b

@@ -17,10 +17,6 @@ from importlib import metadata as _metadata
 if "MUJOCO_GL" not in _os.environ and _sys.platform.startswith("linux") and not (
         _os.environ.get("DISPLAY") or _os.environ.get("WAYLAND_DISPLAY")):
     _os.environ["MUJOCO_GL"] = "egl"
-# dm_control hands every GL call to a dedicated render thread unless this is set before it is imported
-# (its documented switch for single-threaded programs): each hand-off cost ~0.3 ms here, two a render.
-# mmds renders from one thread per process (workers and actors are processes).
-_os.environ.setdefault("DISABLE_RENDER_THREAD_OFFLOADING", "1")
 
 from mmds.errors import MmdsError  # noqa: E402
 
