@@ -1,7 +1,5 @@
 """sensor_msgs/PointCloud2 decoding: the shared real bag, every field layout, and hostile messages."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
@@ -9,8 +7,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from mmds.errors import MmdsRuntimeError
 from mmds.rosimport.pointcloud import MAX_POINTS, pointcloud2
+from mmds_testutil import find_testdata
 
-BAG = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "sensor_msgs_ros2_mcap"
+BAG = find_testdata() / "sensor_msgs_ros2_mcap"
 TS = get_typestore(Stores.ROS2_HUMBLE)
 PointCloud2, PointField = TS.types["sensor_msgs/msg/PointCloud2"], TS.types["sensor_msgs/msg/PointField"]
 Header, Time = TS.types["std_msgs/msg/Header"], TS.types["builtin_interfaces/msg/Time"]
