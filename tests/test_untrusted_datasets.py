@@ -236,6 +236,16 @@ def test_a_video_of_larger_frames_than_declared_is_refused_at_its_first_frame(ds
     _refused(capsys, root, "is 256x256 px, meta/info.json declares 16x16", ("validate",))
 
 
+def test_lerobot_metadata_that_lerobot_dataset_loads_is_checked(ds, tmp_path, capsys):
+    """validate reads without LeRobotDataset, so it checks the files LeRobotDataset would load itself."""
+    root = _copy(ds, tmp_path)
+    (root / "meta" / "stats.json").write_text("{not json")
+    _refused(capsys, root, "stats.json: not readable JSON", ("validate",))
+    root = _copy(ds, tmp_path / "b")
+    (root / "meta" / "tasks.parquet").unlink()
+    _refused(capsys, root, "LeRobot dataset does not read: the dataset has no meta/tasks.parquet", ("validate",))
+
+
 def test_a_garbage_mp4_is_reported(ds, tmp_path, capsys):
     root = _copy(ds, tmp_path)
     (root / VID).write_bytes(np.random.default_rng(0).bytes(4000))

@@ -29,7 +29,7 @@ def read_table(root: Path, pattern: str):
 
     paths = [U.inside(root, str(p.relative_to(root)), root, "a parquet file") for p in sorted(root.glob(pattern))]
     if not paths:
-        raise MmdsError("the dataset has no data files: is it empty or still being written?")
+        raise MmdsError(f"the dataset has no {pattern} (LeRobot v3 files): is it empty or still being written?")
     try:
         return pa.concat_tables([pq.read_table(p) for p in paths])
     except (OSError, pa.ArrowException) as exc:

@@ -80,6 +80,7 @@ class PointGoal(base.Task):
         self.seeds = layout_seeds(opts.layouts)
         self._layouts: dict[int, tuple[Layout, np.ndarray]] = {}  # seed -> layout, free cells
         self.layout: Layout | None = None
+        self._action_spec: specs.BoundedArray | None = None  # built on first use (asked every step)
 
     # ---- layouts and episodes -------------------------------------------------------------
     def layout_for(self, seed: int) -> tuple[Layout, np.ndarray]:
@@ -171,7 +172,7 @@ class PointGoal(base.Task):
 
     # ---- control ----------------------------------------------------------------------------
     def action_spec(self, physics):
-        if getattr(self, "_action_spec", None) is None:  # asked every step: built once (0.08 ms a step)
+        if self._action_spec is None:  # dm_control asks every step: built once (0.08 ms a step)
             o = self.opts
             self._action_spec = specs.BoundedArray((2,), np.float64, [0.0, -o.w_max], [o.v_max, o.w_max],
                                                    name="v,omega")
