@@ -155,10 +155,14 @@ def test_presets_and_bad_options():
     with pytest.raises(MmdsError, match="unknown lidar preset 'hdl'"):
         lidar_config("hdl")
     for kw, msg in (({"channels": 0}, "channels"), ({"range_m": float("inf")}, "range_m"),
-                    ({"dropout": 1.0}, "dropout"), ({"elevation": (10.0, -10.0)}, "elevation")):
+                    ({"dropout": 1.0}, "dropout"), ({"elevation": (10.0, -10.0)}, "elevation"),
+                    ({"points_per_revolution": 0}, "points_per_revolution"), ({"rotation_hz": 0.0}, "rotation_hz"),
+                    ({"range_noise": -0.1}, "range_noise")):
         with pytest.raises(MmdsError, match=msg):
             LidarConfig(**kw).check()
     with pytest.raises(MmdsError, match="at most 4096"):
         BevConfig(extent=(-100.0, 100.0, -100.0, 100.0), cell=0.01).check()
-    with pytest.raises(MmdsError, match="channels"):
+    with pytest.raises(MmdsError, match="channels must be distinct names"):
         BevConfig(channels=("occupancy", "colour")).check()
+    with pytest.raises(MmdsError, match="extent must be x_min < x_max"):
+        BevConfig(extent=(1.0, -1.0, -1.0, 1.0)).check()
